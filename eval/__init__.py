@@ -1,0 +1,1 @@
+"""eval: batch evaluation, sweeps, ablations, figures and benchmarks; the ``cavr`` CLI."""

@@ -1,0 +1,1 @@
+"""train: training of the geometric (PointNet++) encoder."""
