@@ -1,0 +1,209 @@
+"""Dataset splits: generation from a seed, deterministic files, and safe loading.
+
+A dataset folder holds `episodes.npz` (plain arrays, written with fixed zip timestamps so the
+same seed gives the same bytes; loaded with `allow_pickle=False`) and `manifest.json` (the
+generator version, family, split, seed, counts and the SHA-256 of the npz). Scene-level
+arrays are stored once per scene; episode arrays carry a `scene_index`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import io
+import json
+import multiprocessing
+import os
+import zipfile
+
+import numpy as np
+
+from envs import fields as fl
+from envs import template as tp
+from envs.scene import generate_scene
+from envs.tasks import SceneTasks
+
+GENERATOR_VERSION = "1.0"
+FAMILIES = ("roomr", "mrmir")
+SPLITS = ("train", "val", "test")
+SCENES = {"roomr": {"train": 80, "val": 20, "test": 20},
+          "mrmir": {"train": 5000, "val": 500, "test": 500}}
+EPISODES_PER_SCENE = {"roomr": 50, "mrmir": 1}
+SCENE_KEYS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_rbound", "geom_texture",
+              "body_pos", "body_quat", "obj_valid", "obj_half", "obj_family", "open_valid",
+              "open_qmax", "open_piece", "area", "goal_qpos", "scene_seed")
+EPISODE_KEYS = ("episode_id", "scene_index", "episode_index", "start_qpos", "agent_start",
+                "moved", "open_changed", "start_energy", "explore_budget", "nav_budget")
+
+
+class DatasetError(ValueError):
+    """A dataset request or file that cannot be used; the message is one sentence."""
+
+
+def check_request(family: str, split: str, episodes: int | None) -> int:
+    """Validates a request; returns the number of episodes it covers."""
+    if family not in FAMILIES:
+        raise DatasetError(f"Unknown dataset '{family}'; known: {', '.join(FAMILIES)}.")
+    if split not in SPLITS:
+        raise DatasetError(f"Unknown split '{split}'; known: {', '.join(SPLITS)}.")
+    total = SCENES[family][split] * EPISODES_PER_SCENE[family]
+    if episodes is None:
+        return total
+    if episodes <= 0 or episodes > total:
+        raise DatasetError(f"--episodes must be between 1 and {total} for {family}/{split}, "
+                           f"got {episodes}.")
+    return int(episodes)
+
+
+def _seed_seq(seed, family, split, *idx):
+    return np.random.SeedSequence([int(seed), FAMILIES.index(family), SPLITS.index(split),
+                                   *map(int, idx)])
+
+
+def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int,
+                            episode_indices: list[int]):
+    """One scene and the requested episodes of it (host numpy; deterministic)."""
+    for attempt in range(20):
+        rng = np.random.default_rng(_seed_seq(seed, family, split, scene_index, attempt))
+        scene = generate_scene(rng, family)
+        f = fl.scene_fields(scene, rng).as_dict()
+        st = SceneTasks(scene, f)
+        if not st.goal_valid:
+            continue
+        tasks = []
+        for i in episode_indices:
+            t = st.draw(np.random.default_rng(_seed_seq(seed, family, split, scene_index,
+                                                        attempt, 1_000 + i)), i)
+            if t is None:
+                break
+            tasks.append(t)
+        if len(tasks) == len(episode_indices):
+            sc = {k: f[k] for k in SCENE_KEYS if k in f}
+            sc["goal_qpos"] = st.goal_qpos
+            sc["scene_seed"] = np.array([scene_index, attempt])
+            return sc, tasks
+    raise RuntimeError(f"scene {scene_index} of {family}/{split} failed 20 attempts")
+
+
+def _work(args):
+    return generate_scene_episodes(*args)
+
+
+def generate(family: str, split: str, episodes: int | None = None, seed: int = 0,
+             workers: int | None = None, progress=None) -> tuple[dict, dict]:
+    """Generates the first `episodes` episodes of a split. Returns (arrays, manifest)."""
+    n = check_request(family, split, episodes)
+    per = EPISODES_PER_SCENE[family]
+    jobs = []
+    for s in range((n + per - 1) // per):
+        jobs.append((family, split, seed, s, list(range(min(per, n - s * per)))))
+    workers = workers or (min(os.cpu_count() or 1, len(jobs)) if len(jobs) >= 4 else 1)
+    if workers > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with cf.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            results = []
+            for r in pool.map(_work, jobs):
+                results.append(r)
+                if progress:
+                    progress(len(r[1]))
+    else:
+        results = []
+        for j in jobs:
+            results.append(_work(j))
+            if progress:
+                progress(len(results[-1][1]))
+    arrays = {k: np.stack([np.asarray(r[0][k]) for r in results]) for k in SCENE_KEYS}
+    eps = [(s, i, t) for s, (_, ts) in enumerate(results) for i, t in enumerate(ts)]
+    arrays["episode_id"] = np.array([s * per + i for s, i, _ in eps], np.int64)
+    arrays["scene_index"] = np.array([s for s, _, _ in eps], np.int64)
+    arrays["episode_index"] = np.array([i for _, i, _ in eps], np.int64)
+    arrays["start_qpos"] = np.stack([t.start_qpos for *_, t in eps])
+    arrays["agent_start"] = np.stack([t.agent_start for *_, t in eps]).astype(np.int32)
+    arrays["moved"] = np.stack([t.moved for *_, t in eps])
+    arrays["open_changed"] = np.stack([t.open_changed for *_, t in eps])
+    arrays["start_energy"] = np.array([t.start_energy for *_, t in eps])
+    arrays["explore_budget"] = np.array([t.explore_budget for *_, t in eps], np.int32)
+    arrays["nav_budget"] = np.array([t.nav_budget for *_, t in eps], np.int32)
+    for k, v in arrays.items():
+        if v.dtype == np.float64:
+            arrays[k] = v.astype(np.float32)
+    manifest = {
+        "generator_version": GENERATOR_VERSION, "family": family, "split": split,
+        "seed": int(seed), "num_episodes": int(n), "num_scenes": len(jobs),
+        "template_sha256": hashlib.sha256(tp.template_xml(family).encode()).hexdigest(),
+    }
+    return arrays, manifest
+
+
+def _npz_bytes(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for k in sorted(arrays):
+            info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            b = io.BytesIO()
+            np.lib.format.write_array(b, np.ascontiguousarray(arrays[k]), allow_pickle=False)
+            z.writestr(info, b.getvalue())
+    return buf.getvalue()
+
+
+def write(out_dir: str, arrays: dict, manifest: dict) -> None:
+    """Writes a dataset folder atomically (temporary names, then rename)."""
+    os.makedirs(out_dir, exist_ok=True)
+    data = _npz_bytes(arrays)
+    manifest = dict(manifest, npz_sha256=hashlib.sha256(data).hexdigest(),
+                    keys=sorted(arrays))
+    for name, payload in (("episodes.npz", data),
+                          ("manifest.json", (json.dumps(manifest, indent=2, sort_keys=True)
+                                             + "\n").encode())):
+        tmp = os.path.join(out_dir, f".{name}.tmp")
+        with open(tmp, "wb") as fh:
+            fh.write(payload)
+        os.replace(tmp, os.path.join(out_dir, name))
+
+
+def load(path: str) -> tuple[dict, dict]:
+    """Loads and verifies a dataset folder. Raises DatasetError with one sentence."""
+    man_path = os.path.join(path, "manifest.json")
+    npz_path = os.path.join(path, "episodes.npz")
+    if not os.path.isdir(path):
+        raise DatasetError(f"Dataset folder '{path}' does not exist.")
+    try:
+        with open(man_path) as fh:
+            manifest = json.load(fh)
+        family = manifest["family"]
+        sha = manifest["npz_sha256"]
+        keys = manifest["keys"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise DatasetError(f"'{man_path}' is missing or is not a cavr dataset manifest.") from None
+    if family not in FAMILIES:
+        raise DatasetError(f"'{man_path}' names unknown dataset '{family}'.")
+    try:
+        with open(npz_path, "rb") as fh:
+            data = fh.read()
+    except OSError:
+        raise DatasetError(f"'{npz_path}' is missing or unreadable.") from None
+    if hashlib.sha256(data).hexdigest() != sha:
+        raise DatasetError(f"'{npz_path}' is truncated or modified (its SHA-256 does not match "
+                           "the manifest).")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception:
+        raise DatasetError(f"'{npz_path}' is not a readable npz archive.") from None
+    if sorted(arrays) != sorted(keys) or set(SCENE_KEYS + EPISODE_KEYS) - set(arrays):
+        raise DatasetError(f"'{npz_path}' does not hold the arrays its manifest lists.")
+    if manifest.get("template_sha256") != hashlib.sha256(
+            tp.template_xml(family).encode()).hexdigest():
+        raise DatasetError(f"'{path}' was made for another version of the {family} template; "
+                           "regenerate it.")
+    return arrays, manifest
+
+
+def episode_fields(arrays: dict, e: int) -> dict:
+    """Scene fields of episode row `e` (as `SceneFields.as_dict()` plus goal/start qpos)."""
+    s = int(arrays["scene_index"][e])
+    out = {k: arrays[k][s] for k in SCENE_KEYS}
+    for k in EPISODE_KEYS:
+        out[k] = arrays[k][e]
+    return out

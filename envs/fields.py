@@ -1,0 +1,128 @@
+"""Scene -> the per-episode arrays that fill a family template's slots (host numpy).
+
+`SceneFields` holds everything a batched program needs about one scene: model fields for the
+MJX model, procedural texture parameters for the renderer, and the ground truth the metrics
+and the oracle use (object boxes, families, which slots are in use). None of it reaches the
+agent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from envs import objects as ob
+from envs import template as tp
+from envs.scene import Scene
+
+WALL_RGBA = np.array([0.85, 0.83, 0.78, 1.0])
+
+
+@dataclasses.dataclass
+class SceneFields:
+    geom_size: np.ndarray  # (G, 3)
+    geom_pos: np.ndarray  # (G, 3)
+    geom_quat: np.ndarray  # (G, 4)
+    geom_rgba: np.ndarray  # (G, 4)
+    geom_rbound: np.ndarray  # (G,)
+    geom_texture: np.ndarray  # (G, 4)
+    body_pos: np.ndarray  # (B, 3)
+    body_quat: np.ndarray  # (B, 4)
+    qpos: np.ndarray  # (nq,) placed goal configuration
+    obj_valid: np.ndarray  # (N,) bool
+    obj_half: np.ndarray  # (N, 3) oriented bounding box half-extents
+    obj_family: np.ndarray  # (N,) int, -1 unused
+    open_valid: np.ndarray  # (O,) bool, slides then hinges
+    open_qmax: np.ndarray  # (O,) joint value at openness 1
+    open_piece: np.ndarray  # (O,) furniture piece index, -1 unused
+    area: float
+
+    def as_dict(self) -> dict:
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+def _tex(rng, kind=None):
+    kind = rng.choice([0, 1, 2]) if kind is None else kind
+    return np.array([kind, rng.uniform(1.5, 6.0), rng.uniform(0.1, 0.35), rng.uniform()])
+
+
+def scene_fields(scene: Scene, rng: np.random.Generator) -> SceneFields:
+    """Fills the template of `scene.family` with `scene` (objects at their placed poses)."""
+    m, lay = tp.template_model(scene.family)
+    cap = lay.cap
+    size = m.geom_size.copy()
+    pos = m.geom_pos.copy()
+    quat = m.geom_quat.copy()
+    rgba = m.geom_rgba.copy()
+    tex = np.zeros((m.ngeom, 4))
+    body_pos = m.body_pos.copy()
+    body_quat = m.body_quat.copy()
+    qpos = m.qpos0.copy()
+
+    b = scene.plan.bounds()
+    pos[lay.floor] = [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2, -0.05]
+    size[lay.floor] = [(b[2] - b[0]) / 2 + 0.5, (b[3] - b[1]) / 2 + 0.5, 0.05]
+    rgba[lay.floor] = np.append(np.clip(rng.uniform(0.3, 0.7, 3), 0, 1), 1)
+    tex[lay.floor] = _tex(rng, kind=rng.choice([1, 2]))
+    wall_rgba = np.append(np.clip(WALL_RGBA[:3] * rng.uniform(0.85, 1.1, 3), 0, 1), 1)
+    for k, (c, h) in enumerate(scene.plan.walls):
+        g = lay.walls[k]
+        pos[g], size[g], rgba[g] = c, h, wall_rgba
+        tex[g] = [0, 1.0, 0.0, 0.0]
+    for k, ((c, h), col) in enumerate(zip(scene.boxes, scene.box_rgba)):
+        g = lay.boxes[k]
+        pos[g], size[g], rgba[g] = c, h, col
+        tex[g] = _tex(rng)
+
+    open_valid = np.zeros(lay.num_openables, bool)
+    open_qmax = np.zeros(lay.num_openables)
+    open_piece = np.full(lay.num_openables, -1)
+    slides = [i for i, o in enumerate(scene.openables) if o.kind == 0]
+    hinges = [i for i, o in enumerate(scene.openables) if o.kind == 1]
+    open_order = []
+    for group, offset in ((slides, 0), (hinges, cap.slides)):
+        for k, i_scene in enumerate(group):
+            o = scene.openables[i_scene]
+            slot = offset + k
+            g, bd = lay.openable_geoms[slot], lay.openable_bodies[slot]
+            body_pos[bd] = o.body_pos
+            body_quat[bd] = tp.yaw_quat(o.yaw)
+            pos[g], size[g], rgba[g] = o.geom_pos, o.geom_half, o.rgba
+            quat[g] = [1, 0, 0, 0]
+            tex[g] = _tex(rng, kind=0)
+            open_valid[slot] = True
+            open_qmax[slot] = o.qmax
+            open_piece[slot] = o.piece
+            open_order.append((i_scene, slot))
+    for i_scene, slot in open_order:
+        qpos[lay.openable_qpos[slot]] = scene.openness[i_scene] * open_qmax[slot]
+
+    obj_valid = np.zeros(cap.objects, bool)
+    obj_half = np.full((cap.objects, 3), 0.01)
+    obj_family = np.full(cap.objects, -1)
+    for i, inst in enumerate(scene.objects):
+        gc = lay.obj_collision[i]
+        size[gc] = inst.half_extents
+        pos[gc] = 0.0
+        quat[gc] = [1, 0, 0, 0]
+        for k in range(ob.NUM_PARTS):
+            g = lay.obj_parts[i, k]
+            size[g], pos[g], quat[g] = inst.size[k], inst.pos[k], inst.quat[k]
+            rgba[g] = inst.rgba[k]
+            tex[g] = inst.texture[k]
+        a = lay.obj_qpos[i]
+        qpos[a:a + 3] = scene.obj_pos[i]
+        qpos[a + 3:a + 7] = tp.yaw_quat(scene.obj_yaw[i])
+        obj_valid[i] = True
+        obj_half[i] = inst.half_extents
+        obj_family[i] = inst.family
+    rbound = tp.geom_rbound(m.geom_type, size)
+    return SceneFields(size, pos, quat, rgba, rbound, tex, body_pos, body_quat, qpos, obj_valid,
+                       obj_half, obj_family, open_valid, open_qmax, open_piece, scene.plan.area)
+
+
+def scene_model(family: str, f: dict) -> mujoco.MjModel:
+    """A standalone C model of one scene (same geom/body/qpos order as the template)."""
+    return mujoco.MjModel.from_xml_string(tp.template_xml(family, f))

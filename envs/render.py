@@ -1,0 +1,400 @@
+"""Fused RGB-D ray caster for MJX scenes of planes, boxes, spheres and capsules.
+
+One room per call; ``render_batch`` vmaps over rooms. Per frame, every geom's world pose is
+turned into a local ray origin once; the ray/geom tests then broadcast a chunk of geoms of
+one type over all pixels (``(chunk, P)`` arrays), and ``lax.scan`` over the chunks carries
+the running nearest hit ``(t, id)`` per pixel, so ``(pixels, geoms)`` is never materialised
+for all geoms at once (``chunk=None``: one broadcast per geom type). Camera rays are
+separable (column term + row term), so a geom-frame ray direction costs one add per
+component and pixel. Shading is deferred: only the winning geom of each pixel is gathered.
+``chunk`` is static: under ``jax.jit`` pass it through ``static_argnames``.
+
+Ray semantics follow MuJoCo's ``mj_ray`` (checked against the C function in the tests):
+- a ray starting inside a box, sphere or capsule hits its far side (the exit distance);
+- planes are one-sided: only rays coming from the +z side of the plane's frame hit, and a
+  plane with positive ``size[0:2]`` is a finite rectangle (size 0 means infinite);
+- a geom is hit only if ``active`` and its rgba alpha is non-zero (``mj_ray`` skips alpha-0
+  geoms without a material; ``geom_table_from_model`` resolves material colours);
+- hits farther than ``cfg.max_range`` count as misses: depth ``max_range``, id -1.
+
+Colour is ``rgba[:3] * texture * shading``: a procedural texture evaluated at the hit point
+in the geom's local frame (so the pattern moves with the object) and Lambert shading from a
+key and a fill directional light plus ambient (normals face the camera: two-sided).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from jax import lax
+
+from envs.camera import CameraConfig, camera_rotation
+
+PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
+SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+SUPPORTED_TYPES = (PLANE, SPHERE, CAPSULE, BOX)
+
+TEX_PLAIN, TEX_CHECKER, TEX_STRIPES = 0, 1, 2
+MINVAL = 1e-15  # mujoco.mjMINVAL
+_L_KEY = np.array([0.25, 0.5, 0.83], np.float32) / np.linalg.norm([0.25, 0.5, 0.83])
+_L_FILL = np.array([-0.5, -0.3, 0.3], np.float32) / np.linalg.norm([-0.5, -0.3, 0.3])
+AMBIENT, KEY, FILL = 0.3, 0.6, 0.25
+BACKGROUND = (0.0, 0.0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class GeomTable:
+    """Per-geom render data (a pytree; ``geom_type`` is static metadata).
+
+    Attributes:
+      geom_type: static tuple of G MuJoCo geom type ids (plane/sphere/capsule/box).
+      size: (G, 3) float32 MuJoCo geom sizes.
+      rgba: (G, 4) float32 base colour; alpha 0 makes the geom invisible.
+      texture: (G, 4) float32 ``[kind (0 plain, 1 checker, 2 stripes), cycles per metre,
+        contrast 0..1, phase]``.
+      active: (G,) bool; inactive (parked) geoms are never hit.
+    Leaves may carry a leading room axis; ``table_axes`` gives the matching vmap axes.
+    """
+
+    geom_type: tuple[int, ...]
+    size: jax.Array
+    rgba: jax.Array
+    texture: jax.Array
+    active: jax.Array
+
+    @property
+    def types(self) -> np.ndarray:
+        return np.asarray(self.geom_type, np.int32)
+
+
+jax.tree_util.register_dataclass(
+    GeomTable, data_fields=["size", "rgba", "texture", "active"], meta_fields=["geom_type"]
+)
+
+
+def geom_table_from_model(
+    m: mujoco.MjModel, texture=None, active=None, size=None, rgba=None
+) -> GeomTable:
+    """Builds the table of a compiled model; overrides may carry a leading room axis.
+
+    Args:
+      m: compiled MuJoCo model whose geoms are all plane/sphere/capsule/box.
+      texture: optional (..., G, 4) texture parameters (default plain).
+      active: optional (..., G) bool (default all active).
+      size: optional (..., G, 3) sizes (default ``m.geom_size``).
+      rgba: optional (..., G, 4) colours (default geom rgba, or material rgba if assigned).
+
+    Returns:
+      GeomTable.
+    """
+    types = tuple(int(t) for t in m.geom_type)
+    bad = sorted({t for t in types if t not in SUPPORTED_TYPES})
+    if bad:
+        raise ValueError(f"unsupported geom types {bad}; use plane, sphere, capsule or box")
+    g = m.ngeom
+    if rgba is None:
+        rgba = np.array(m.geom_rgba, np.float32)
+        has_mat = m.geom_matid >= 0
+        rgba[has_mat] = m.mat_rgba[m.geom_matid[has_mat]]
+    size = m.geom_size if size is None else size
+    texture = np.zeros((g, 4), np.float32) if texture is None else texture
+    active = np.ones((g,), bool) if active is None else active
+    return GeomTable(
+        geom_type=types,
+        size=jnp.asarray(size, jnp.float32),
+        rgba=jnp.asarray(rgba, jnp.float32),
+        texture=jnp.asarray(texture, jnp.float32),
+        active=jnp.asarray(active, bool),
+    )
+
+
+def table_axes(table: GeomTable) -> GeomTable:
+    """vmap ``in_axes`` for a table: 0 for leaves with a leading room axis, else None."""
+    ax = lambda x, nd: 0 if jnp.ndim(x) == nd + 1 else None
+    return GeomTable(
+        geom_type=table.geom_type,
+        size=ax(table.size, 2),
+        rgba=ax(table.rgba, 2),
+        texture=ax(table.texture, 2),
+        active=ax(table.active, 1),
+    )
+
+
+def _quad(b: jax.Array, c: jax.Array, a=1.0) -> tuple[jax.Array, jax.Array]:
+    """Non-negative roots of ``a x^2 + 2 b x + c = 0`` (inf where none), as MuJoCo."""
+    det = b * b - a * c
+    sq = jnp.sqrt(jnp.maximum(det, 0.0))
+    a = jnp.where(a == 0, MINVAL, a)
+    x0, x1 = (-b - sq) / a, (-b + sq) / a
+    bad = det < MINVAL
+    return jnp.where(bad | (x0 < 0), jnp.inf, x0), jnp.where(bad | (x1 < 0), jnp.inf, x1)
+
+
+def _safe(x: jax.Array) -> jax.Array:
+    return jnp.where(x == 0, MINVAL, x)
+
+
+# Ray/geom tests in struct-of-arrays form: o = (ox, oy, oz) local origins and s = (sx, sy, sz)
+# sizes, each (K, 1, ...); d = (dx, dy, dz) local directions (not necessarily unit), each
+# (K, *pix); a = |d|^2. Each returns t (K, *pix) in units of |d|, inf where the ray misses.
+
+
+def _hit_plane(o, d, s, a):
+    del a
+    t = -o[2] / _safe(d[2])
+    ok = (d[2] <= -MINVAL) & (t >= 0)
+    for a in (0, 1):  # finite rectangle when size > 0
+        ok &= (s[a] <= 0) | (jnp.abs(o[a] + t * d[a]) <= s[a])
+    return jnp.where(ok, t, jnp.inf)
+
+
+def _hit_sphere(o, d, s, a):
+    b = o[0] * d[0] + o[1] * d[1] + o[2] * d[2]
+    x0, x1 = _quad(b, o[0] * o[0] + o[1] * o[1] + o[2] * o[2] - s[0] * s[0], a)
+    return jnp.where(jnp.isinf(x0), x1, x0)
+
+
+def _hit_capsule(o, d, s, a):
+    r, h = s[0], s[1]
+    bxy = o[0] * d[0] + o[1] * d[1]
+    cxy = o[0] * o[0] + o[1] * o[1] - r * r
+    x0, x1 = _quad(bxy, cxy, d[0] * d[0] + d[1] * d[1])
+    x = jnp.where(jnp.isinf(x0), x1, x0)
+    x = jnp.where(jnp.abs(o[2] + x * d[2]) <= h, x, jnp.inf)
+    for sign in (1.0, -1.0):  # top cap, bottom cap: accept only the outer half-sphere
+        dz = o[2] - sign * h
+        y0, y1 = _quad(bxy + dz * d[2], cxy + dz * dz, a)
+        for y in (y0, y1):
+            x = jnp.where((sign * (o[2] + y * d[2]) >= h) & (y < x), y, x)
+    return x
+
+
+def _hit_box(o, d, s, a):
+    del a
+    tn, tf = None, None
+    for k in range(3):
+        inv = 1.0 / _safe(d[k])
+        t1, t2 = (-s[k] - o[k]) * inv, (s[k] - o[k]) * inv
+        lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+        tn = lo if tn is None else jnp.maximum(tn, lo)
+        tf = hi if tf is None else jnp.minimum(tf, hi)
+    t = jnp.where(tn >= 0, tn, tf)
+    return jnp.where((tn <= tf) & (tf >= 0), t, jnp.inf)
+
+
+_HIT = {PLANE: _hit_plane, SPHERE: _hit_sphere, CAPSULE: _hit_capsule, BOX: _hit_box}
+
+
+def _cast(geom_xpos, geom_xmat, table, origin, local_dirs, norm2, pix_shape, chunk):
+    """Nearest visible geom per ray, in units of the (unnormalised) ray directions.
+
+    ``local_dirs(r)`` gives the 3 direction components, each (K, *pix_shape), in the frames
+    of rotations r (K, 3, 3), or in world axes, each pix_shape, when r is None (spheres);
+    ``norm2`` is the squared direction length (pix_shape or scalar).
+    """
+    pos = jnp.asarray(geom_xpos, jnp.float32)
+    rot = jnp.asarray(geom_xmat, jnp.float32).reshape(-1, 3, 3)
+    visible = table.active & (table.rgba[:, 3] != 0)
+    o_world = jnp.asarray(origin, jnp.float32) - pos
+    o_local = jnp.einsum("gcl,gc->gl", rot, o_world)  # world->local, once per frame
+    t_best = jnp.full(pix_shape, jnp.inf, jnp.float32)
+    id_best = jnp.full(pix_shape, -1, jnp.int32)
+    bshape = (-1,) + (1,) * len(pix_shape)
+    types = table.types
+    for typ in SUPPORTED_TYPES:
+        idx = np.nonzero(types == typ)[0]
+        if idx.size == 0:
+            continue
+        k = idx.size if chunk is None else min(int(chunk), idx.size)
+        n_chunks = -(-idx.size // k)
+        pad = n_chunks * k - idx.size
+        ids = np.concatenate([idx, np.full(pad, idx[0])]).astype(np.int32)
+        valid = np.concatenate([np.ones(idx.size, bool), np.zeros(pad, bool)])
+        o_g = o_world if typ == SPHERE else o_local  # spheres need no rotation
+        xs = (
+            jnp.asarray(ids.reshape(n_chunks, k)),
+            o_g[ids].reshape(n_chunks, k, 3),
+            rot[ids].reshape(n_chunks, k, 3, 3),
+            table.size[ids].reshape(n_chunks, k, 3),
+            (visible[ids] & valid).reshape(n_chunks, k),
+        )
+
+        def body(carry, x, typ=typ):
+            t_run, id_run = carry
+            gid, o, r, s, vis = x
+            d = local_dirs(None if typ == SPHERE else r)
+            o = tuple(o[:, i].reshape(bshape) for i in range(3))
+            t = _HIT[typ](o, d, tuple(s[:, i].reshape(bshape) for i in range(3)), norm2)
+            t = jnp.where(vis.reshape(bshape), t, jnp.inf)
+            kmin = jnp.argmin(t, axis=0)
+            tmin = jnp.min(t, axis=0)
+            better = tmin < t_run
+            return (jnp.where(better, tmin, t_run), jnp.where(better, gid[kmin], id_run)), None
+
+        if n_chunks == 1:
+            (t_best, id_best), _ = body((t_best, id_best), jax.tree.map(lambda a: a[0], xs))
+        else:
+            (t_best, id_best), _ = lax.scan(body, (t_best, id_best), xs)
+    return t_best, id_best
+
+
+def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk: int | None = 8):
+    """Nearest visible geom along rays from one origin.
+
+    Args:
+      geom_xpos: (G, 3) world geom positions.
+      geom_xmat: (G, 3, 3) or (G, 9) world geom rotations.
+      table: GeomTable of one room (no room axis).
+      origin: (3,) ray origin.
+      dirs: (P, 3) unit ray directions.
+      chunk: static geoms per scan step (None: each geom type in one broadcast).
+
+    Returns:
+      ``(dist (P,) float32, inf for a miss; geom_id (P,) int32, -1 for a miss)``.
+    """
+    dirs = jnp.asarray(dirs, jnp.float32)
+    dw = (dirs[:, 0], dirs[:, 1], dirs[:, 2])
+
+    def local_dirs(r):
+        if r is None:
+            return dw
+        return tuple(sum(dw[c] * r[:, c, a, None] for c in range(3)) for a in range(3))
+
+    return _cast(geom_xpos, geom_xmat, table, origin, local_dirs, 1.0, dirs.shape[:1], chunk)
+
+
+def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
+    """``raycast`` over the camera's pixel grid, using that pixel rays are separable.
+
+    The unnormalised ray of pixel (i, j) is ``x_j r + y_i u + f_px fwd``; in a geom frame
+    each component is a per-column term plus a per-row term (one add per pixel).
+
+    Returns:
+      dist (H, W) along the unit rays (inf on a miss), geom_id (H, W), unit dirs (H, W, 3).
+    """
+    h, w = cfg.height, cfg.width
+    rot_cam = camera_rotation(pose)
+    right, up, fwd = rot_cam[:, 0], rot_cam[:, 1], -rot_cam[:, 2]
+    xj = jnp.asarray(np.arange(w, dtype=np.float32) + 0.5 - w / 2)[None, :]  # (1, W)
+    yi = -jnp.asarray(np.arange(h, dtype=np.float32) + 0.5 - h / 2)[:, None]  # (H, 1)
+    fpx = jnp.float32(cfg.focal_px)
+    dworld = tuple(xj * right[a] + yi * up[a] + fpx * fwd[a] for a in range(3))
+    norm2 = xj * xj + yi * yi + fpx * fpx
+
+    def local_dirs(r):
+        if r is None:
+            return tuple(x[None] for x in dworld)
+        ax = [jnp.einsum("kca,c->ka", r, v) for v in (right, up, fwd)]  # (K, 3) each
+        return tuple(
+            (xj[None] * ax[0][:, a, None, None] + fpx * ax[2][:, a, None, None])
+            + yi[None] * ax[1][:, a, None, None]
+            for a in range(3)
+        )
+
+    t, gid = _cast(geom_xpos, geom_xmat, table, pose[:3], local_dirs, norm2, (h, w), chunk)
+    norm = jnp.sqrt(norm2)
+    dirs = jnp.stack(dworld, axis=-1) / norm[..., None]
+    return t * norm, gid, dirs
+
+
+def _surface(q, s, typ):
+    """Local outward normal (P,3) and in-face mask (P,3) of hit points q (P,3)."""
+    eye = jnp.eye(3, dtype=jnp.float32)
+    n_plane = jnp.broadcast_to(eye[2], q.shape)
+    n_sphere = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+    axis = q.at[:, 2].add(-jnp.clip(q[:, 2], -s[:, 1], s[:, 1]))
+    n_caps = axis / jnp.maximum(jnp.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
+    face = jnp.argmax(jnp.abs(q) / jnp.maximum(s, 1e-12), axis=-1)
+    n_box = eye[face] * jnp.where(jnp.take_along_axis(q, face[:, None], 1) < 0, -1.0, 1.0)
+    t = typ[:, None]
+    normal = jnp.where(
+        t == PLANE, n_plane, jnp.where(t == SPHERE, n_sphere, jnp.where(t == BOX, n_box, n_caps))
+    )
+    flat = (t == PLANE) | (t == BOX)  # flat faces: drop the normal axis from the pattern
+    in_face = jnp.where(flat, 1.0 - jnp.abs(jnp.where(t == PLANE, n_plane, n_box)), 1.0)
+    return normal, in_face
+
+
+def _texture(q, in_face, tex):
+    """Texture factor (P,) at local points q (P,3) for parameters tex (P,4)."""
+    kind, freq, contrast, phase = (tex[:, i] for i in range(4))
+    u = q * freq[:, None] + phase[:, None]
+    checker = jnp.mod(jnp.sum(jnp.floor(u) * in_face, -1), 2.0)
+    stripes = jnp.mod(jnp.floor(jnp.sum(q * in_face, -1) * freq + phase), 2.0)
+    kind = jnp.round(kind)
+    pattern = jnp.where(kind == TEX_CHECKER, checker, jnp.where(kind == TEX_STRIPES, stripes, 0))
+    return 1.0 - jnp.clip(contrast, 0.0, 1.0) * pattern
+
+
+def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=8):
+    """Renders one room.
+
+    Args:
+      geom_xpos: (G, 3) world geom positions (``mjx.Data.geom_xpos``).
+      geom_xmat: (G, 3, 3) or (G, 9) world geom rotations.
+      table: GeomTable of this room (no room axis).
+      pose: (5,) camera pose ``(x, y, z, yaw, pitch)``.
+      cfg: static camera configuration.
+      chunk: static geoms per scan step (None: whole geom type at once).
+
+    Returns:
+      dict with depth (H, W) float32 metres along the ray (``max_range`` on a miss),
+      rgb (H, W, 3) uint8, geom_id (H, W) int32 (-1 on a miss) and normal (H, W, 3)
+      float32 world normals facing the camera (zero on a miss).
+    """
+    h, w = cfg.height, cfg.width
+    pose = jnp.asarray(pose, jnp.float32)
+    origin = pose[:3]
+    t, gid, dirs = _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk)
+    t, gid, dirs = t.reshape(-1), gid.reshape(-1), dirs.reshape(-1, 3)
+    hit = t <= cfg.max_range
+    gid = jnp.where(hit, gid, -1)
+    depth = jnp.where(hit, t, jnp.float32(cfg.max_range))
+    # Deferred shading: gather only the winning geom of each pixel.
+    g = jnp.maximum(gid, 0)
+    pos = jnp.asarray(geom_xpos, jnp.float32)[g]
+    rot = jnp.asarray(geom_xmat, jnp.float32).reshape(-1, 3, 3)[g]
+    point = origin + jnp.where(hit, t, 0.0)[:, None] * dirs
+    q = jnp.einsum("pcl,pc->pl", rot, point - pos)
+    size = table.size[g]
+    n_local, in_face = _surface(q, size, jnp.asarray(table.types)[g])
+    normal = jnp.einsum("pcl,pl->pc", rot, n_local)
+    normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
+    shade = (
+        AMBIENT
+        + KEY * jnp.maximum(normal @ jnp.asarray(_L_KEY), 0.0)
+        + FILL * jnp.maximum(normal @ jnp.asarray(_L_FILL), 0.0)
+    )
+    colour = table.rgba[g, :3] * (_texture(q, in_face, table.texture[g]) * shade)[:, None]
+    colour = jnp.where(hit[:, None], colour, jnp.asarray(BACKGROUND, jnp.float32))
+    rgb = jnp.round(jnp.clip(colour, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+    return {
+        "depth": depth.reshape(h, w),
+        "rgb": rgb.reshape(h, w, 3),
+        "geom_id": gid.reshape(h, w).astype(jnp.int32),
+        "normal": jnp.where(hit[:, None], normal, 0.0).reshape(h, w, 3),
+    }
+
+
+def render_batch(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=8):
+    """Renders B rooms: ``vmap(render, in_axes=(0, 0, table_axes(table), 0, None))``.
+
+    Args:
+      geom_xpos: (B, G, 3); geom_xmat: (B, G, 3, 3) or (B, G, 9); pose: (B, 5).
+      table: GeomTable whose leaves may or may not carry the room axis B.
+      cfg: static camera configuration; chunk: static, as in ``render``.
+
+    Returns:
+      dict of ``render``'s outputs with a leading B axis.
+    """
+    fn = functools.partial(render, chunk=chunk)
+    return jax.vmap(fn, in_axes=(0, 0, table_axes(table), 0, None))(
+        geom_xpos, geom_xmat, table, pose, cfg
+    )

@@ -1,0 +1,194 @@
+"""Benchmark: fast ray caster (``envs.render``) against vmapped ``mjx.ray`` (``envs.render_ref``).
+
+    python -m eval.bench_render --batch 64 --resolution 64 --json out.json
+
+Both paths render the same batch of rooms in the same run (warm-up, then the median of
+several timed repetitions with ``block_until_ready``). The scene comes from a builder
+function ``scene_fn(batch, seed) -> BenchScene``; ``default_scene`` is a test-like room of
+about 100 geoms until the procedural room template exists (``run(scene_fn=...)``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs.camera import CameraConfig
+from envs.render import geom_table_from_model, render_batch
+from envs.render_ref import render_ref_batch
+
+
+@dataclasses.dataclass
+class BenchScene:
+    """A batch of rooms of one model template.
+
+    Attributes:
+      model: compiled MuJoCo model (declares a ``<material>``; geoms plane/box/sphere/capsule).
+      qpos: (B, nq) joint positions per room.
+      poses: (B, 5) camera poses.
+      geom_size: optional (B, G, 3) per-room sizes.
+      texture: optional (G, 4) or (B, G, 4) texture parameters.
+      active: optional (G,) or (B, G) bool.
+    """
+
+    model: mujoco.MjModel
+    qpos: np.ndarray
+    poses: np.ndarray
+    geom_size: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    active: np.ndarray | None = None
+
+
+def _room_xml(rng: np.random.Generator, n_objects: int) -> str:
+    """A 8 m x 6 m room: floor, ceiling, walls, furniture, a drawer, a door, free objects."""
+    f = lambda v: " ".join(f"{x:.4f}" for x in v)
+    geoms = [
+        '<geom type="plane" size="0 0 0.1" rgba="0.6 0.55 0.5 1"/>',
+        '<geom type="box" pos="0 0 3.05" size="4 3 0.05" rgba="0.9 0.9 0.9 1"/>',
+    ]
+    for pos, size in [((4.05, 0, 1.5), (0.05, 3, 1.5)), ((-4.05, 0, 1.5), (0.05, 3, 1.5)),
+                      ((0, 3.05, 1.5), (4, 0.05, 1.5)), ((0, -3.05, 1.5), (4, 0.05, 1.5))]:
+        geoms.append(f'<geom type="box" pos="{f(pos)}" size="{f(size)}" rgba="0.8 0.8 0.7 1"/>')
+    for _ in range(10):
+        s = rng.uniform([0.2, 0.2, 0.2], [0.8, 0.5, 0.5])
+        p = (*rng.uniform([-3.2, -2.4], [3.2, 2.4]), s[2])
+        geoms.append(f'<geom type="box" pos="{f(p)}" size="{f(s)}" '
+                     f'euler="0 0 {rng.uniform(0, 180):.1f}" rgba="{f(rng.uniform(0.2, 1, 3))} 1"/>')
+    bodies = [
+        (
+            '<body pos="3.5 2 0.4"><joint type="slide" axis="1 0 0" range="-0.4 0"/>'
+            '<geom type="box" size="0.3 0.4 0.1" rgba="0.5 0.3 0.2 1"/></body>'
+        ),
+        (
+            '<body pos="-3.9 -1 0"><joint type="hinge" axis="0 0 1" range="0 1.57"/>'
+            '<geom type="box" pos="0 0.45 1" size="0.03 0.45 1" rgba="0.4 0.25 0.1 1"/></body>'
+        ),
+    ]
+    for i in range(n_objects):
+        kind = i % 3
+        rgba = f"{f(rng.uniform(0.1, 1, 3))} 1"
+        if kind == 0:
+            g = f'<geom type="box" size="{f(rng.uniform(0.04, 0.2, 3))}" rgba="{rgba}"/>'
+        elif kind == 1:
+            g = f'<geom type="sphere" size="{rng.uniform(0.04, 0.2):.4f}" rgba="{rgba}"/>'
+        else:
+            g = (f'<geom type="capsule" size="{rng.uniform(0.03, 0.1):.4f} '
+                 f'{rng.uniform(0.05, 0.2):.4f}" rgba="{rgba}"/>')
+        bodies.append(f'<body name="obj{i}"><freejoint/>{g}</body>')
+    return ('<mujoco><asset><material name="default"/></asset><worldbody>'
+            + "".join(geoms) + "".join(bodies) + "</worldbody></mujoco>")
+
+
+def default_scene(batch: int, seed: int = 0, n_objects: int = 84) -> BenchScene:
+    """Test-like room of ~100 geoms; rooms differ in object poses, sizes, joints, camera."""
+    rng = np.random.default_rng(seed)
+    model = mujoco.MjModel.from_xml_string(_room_xml(rng, n_objects))
+    qpos = np.tile(model.qpos0, (batch, 1))
+    qpos[:, 0] = rng.uniform(-0.4, 0.0, batch)  # drawer
+    qpos[:, 1] = rng.uniform(0.0, 1.57, batch)  # door
+    obj = qpos[:, 2:].reshape(batch, n_objects, 7)
+    obj[..., :2] = rng.uniform([-3.5, -2.5], [3.5, 2.5], (batch, n_objects, 2))
+    obj[..., 2] = rng.uniform(0.1, 1.5, (batch, n_objects))
+    quat = rng.normal(size=(batch, n_objects, 4))
+    obj[..., 3:] = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    qpos[:, 2:] = obj.reshape(batch, -1)
+    poses = np.stack([
+        rng.uniform(-3, 3, batch), rng.uniform(-2, 2, batch), np.full(batch, 1.5),
+        rng.integers(0, 4, batch) * (np.pi / 2), rng.integers(-2, 2, batch) * (np.pi / 6),
+    ], axis=1).astype(np.float32)
+    scale = np.ones((batch, model.ngeom, 1), np.float32)
+    scale[:, model.ngeom - n_objects:] = rng.uniform(0.8, 1.2, (batch, n_objects, 1))
+    texture = np.zeros((model.ngeom, 4), np.float32)
+    texture[:, 0] = np.arange(model.ngeom) % 3
+    texture[:, 1:] = (4.0, 0.4, 0.0)
+    return BenchScene(model, qpos, poses, geom_size=model.geom_size[None] * scale,
+                      texture=texture)
+
+
+def _time(fn, args, reps: int) -> tuple[float, float]:
+    """(compile + first run seconds, median seconds of ``reps`` timed runs)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times)
+
+
+def run(batch: int, resolution: int, reps: int = 5, chunks=(8,), scene_fn=default_scene,
+        seed: int = 0, skip_ref: bool = False) -> dict:
+    """Times both paths on one batch; returns the result record."""
+    scene = scene_fn(batch, seed)
+    cfg = CameraConfig(resolution=resolution)
+    mx = mjx.put_model(scene.model)
+    d0 = mjx.make_data(mx)
+    data = jax.jit(jax.vmap(lambda q: mjx.kinematics(mx, d0.replace(qpos=q))))(
+        jnp.asarray(scene.qpos, jnp.float32))
+    size = None if scene.geom_size is None else jnp.asarray(scene.geom_size, jnp.float32)
+    table = geom_table_from_model(scene.model, texture=scene.texture, active=scene.active,
+                                  size=size)
+    poses = jnp.asarray(scene.poses, jnp.float32)
+    dev = jax.devices()[0]
+    rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
+           "resolution": resolution, "ngeom": int(scene.model.ngeom), "reps": reps,
+           "jax": jax.__version__, "fast": {}}
+    for chunk in chunks:
+        fast = jax.jit(lambda xp, xm, tb, p, c=chunk: render_batch(xp, xm, tb, p, cfg, chunk=c))
+        first, med = _time(fast, (data.geom_xpos, data.geom_xmat, table, poses), reps)
+        rec["fast"][str(chunk)] = {"fps": batch / med, "median_s": med, "first_s": first}
+    best = max(rec["fast"], key=lambda k: rec["fast"][k]["fps"])
+    rec["fast_best_chunk"], rec["fast_fps"] = best, rec["fast"][best]["fps"]
+    if not skip_ref:
+        active = None if scene.active is None else jnp.broadcast_to(
+            jnp.asarray(scene.active), (batch, scene.model.ngeom))
+        ref = jax.jit(lambda d, p, s, a: render_ref_batch(mx, d, p, cfg, geom_size=s, active=a))
+        first, med = _time(ref, (data, poses, size, active), reps)
+        rec["ref"] = {"fps": batch / med, "median_s": med, "first_s": first}
+        rec["ref_fps"] = batch / med
+        rec["ratio"] = rec["fast_fps"] / rec["ref_fps"]
+    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+    rec["peak_bytes"] = None if not stats else stats.get("peak_bytes_in_use")
+    return rec
+
+
+def _chunk(s: str):
+    return None if s.lower() == "none" else int(s)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--resolution", type=int, default=64)
+    p.add_argument("--reps", type=int, default=5)
+    p.add_argument("--chunks", type=lambda s: [_chunk(x) for x in s.split(",")], default=[8],
+                   help="comma list of fast-path chunk sizes ('none' = whole type at once)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--skip-ref", action="store_true")
+    p.add_argument("--json", type=str, default=None)
+    a = p.parse_args(argv)
+    rec = run(a.batch, a.resolution, a.reps, tuple(a.chunks), seed=a.seed, skip_ref=a.skip_ref)
+    print(json.dumps(rec, indent=2))
+    if a.json:
+        tmp = f"{a.json}.tmp{os.getpid()}"
+        with open(tmp, "w") as fh:
+            json.dump(rec, fh, indent=2)
+        os.replace(tmp, a.json)
+    return rec
+
+
+if __name__ == "__main__":
+    main()
