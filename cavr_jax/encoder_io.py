@@ -14,7 +14,9 @@ nothing is unpickled.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -103,6 +105,18 @@ def save_encoder(
     if metrics is not None:
         _write_json(directory / METRICS_FILE, metrics)
     return directory
+
+
+@contextlib.contextmanager
+def _quiet_orbax():
+    """Silences orbax's absl log lines while it probes a checkpoint that may be damaged."""
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def _resolve(path: Path) -> Path:
@@ -215,7 +229,7 @@ def load_encoder(path: str | os.PathLike) -> tuple[EncoderConfig, Params]:
     target = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), expected
     )
-    with ocp.StandardCheckpointer() as checkpointer:
+    with _quiet_orbax(), ocp.StandardCheckpointer() as checkpointer:
         try:
             metadata = checkpointer.metadata(checkpoint)
             item = getattr(metadata, "item_metadata", metadata)

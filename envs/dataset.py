@@ -31,7 +31,8 @@ SCENES = {"roomr": {"train": 80, "val": 20, "test": 20},
 EPISODES_PER_SCENE = {"roomr": 50, "mrmir": 1}
 SCENE_KEYS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_rbound", "geom_texture",
               "body_pos", "body_quat", "obj_valid", "obj_half", "obj_family", "open_valid",
-              "open_qmax", "open_piece", "area", "goal_qpos", "scene_seed")
+              "open_qmax", "open_piece", "area", "room_rects", "goal_qpos", "scene_seed")
+MAX_RECTS = 8
 EPISODE_KEYS = ("episode_id", "scene_index", "episode_index", "start_qpos", "agent_start",
                 "moved", "open_changed", "start_energy", "explore_budget", "nav_budget")
 
@@ -81,6 +82,9 @@ def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int
             sc = {k: f[k] for k in SCENE_KEYS if k in f}
             sc["goal_qpos"] = st.goal_qpos
             sc["scene_seed"] = np.array([scene_index, attempt])
+            rects = np.full((MAX_RECTS, 4), np.nan)
+            rects[:len(scene.plan.rects)] = scene.plan.rects
+            sc["room_rects"] = rects
             return sc, tasks
     raise RuntimeError(f"scene {scene_index} of {family}/{split} failed 20 attempts")
 

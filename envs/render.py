@@ -7,14 +7,16 @@ the running nearest hit ``(t, id)`` per pixel, so ``(pixels, geoms)`` is never m
 for all geoms at once (``chunk=None``: one broadcast per geom type). Camera rays are
 separable (column term + row term), so a geom-frame ray direction costs one add per
 component and pixel. Shading is deferred: only the winning geom of each pixel is gathered.
-``chunk`` is static: under ``jax.jit`` pass it through ``static_argnames``.
+``chunk`` is static (under ``jax.jit``, a ``static_argnames``).
 
 Ray semantics follow MuJoCo's ``mj_ray`` (checked against the C function in the tests):
 - a ray starting inside a box, sphere or capsule hits its far side (the exit distance);
 - planes are one-sided: only rays coming from the +z side of the plane's frame hit, and a
   plane with positive ``size[0:2]`` is a finite rectangle (size 0 means infinite);
-- a geom is hit only if ``active`` and its rgba alpha is non-zero (``mj_ray`` skips alpha-0
-  geoms without a material; ``geom_table_from_model`` resolves material colours);
+- a geom is hit only if ``active`` and its table alpha is non-zero. ``mj_ray`` tests the
+  geom's alpha, or its material's alpha when it has a material; the table holds MuJoCo's
+  visual colour (geom rgba, or the material's while the geom rgba is the default), so an
+  alpha-0 geom with an opaque material is hit by ``mj_ray`` only: park with ``active``;
 - hits farther than ``cfg.max_range`` count as misses: depth ``max_range``, id -1.
 
 Colour is ``rgba[:3] * texture * shading``: a procedural texture evaluated at the hit point
@@ -35,10 +37,9 @@ from jax import lax
 
 from envs.camera import CameraConfig, camera_rotation
 
-PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
-SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
-CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
-BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+_G = mujoco.mjtGeom
+PLANE, SPHERE, CAPSULE, BOX = (int(t) for t in (_G.mjGEOM_PLANE, _G.mjGEOM_SPHERE,
+                                                 _G.mjGEOM_CAPSULE, _G.mjGEOM_BOX))
 SUPPORTED_TYPES = (PLANE, SPHERE, CAPSULE, BOX)
 
 TEX_PLAIN, TEX_CHECKER, TEX_STRIPES = 0, 1, 2
@@ -89,7 +90,7 @@ def geom_table_from_model(
       texture: optional (..., G, 4) texture parameters (default plain).
       active: optional (..., G) bool (default all active).
       size: optional (..., G, 3) sizes (default ``m.geom_size``).
-      rgba: optional (..., G, 4) colours (default geom rgba, or material rgba if assigned).
+      rgba: optional (..., G, 4) colours (default: MuJoCo's visual geom/material rule).
 
     Returns:
       GeomTable.
@@ -99,10 +100,10 @@ def geom_table_from_model(
     if bad:
         raise ValueError(f"unsupported geom types {bad}; use plane, sphere, capsule or box")
     g = m.ngeom
-    if rgba is None:
+    if rgba is None:  # MuJoCo's visual rule: a non-default geom rgba overrides the material
         rgba = np.array(m.geom_rgba, np.float32)
-        has_mat = m.geom_matid >= 0
-        rgba[has_mat] = m.mat_rgba[m.geom_matid[has_mat]]
+        use_mat = (m.geom_matid >= 0) & np.all(rgba == np.float32([0.5, 0.5, 0.5, 1.0]), 1)
+        rgba[use_mat] = m.mat_rgba[m.geom_matid[use_mat]]
     size = m.geom_size if size is None else size
     texture = np.zeros((g, 4), np.float32) if texture is None else texture
     active = np.ones((g,), bool) if active is None else active
@@ -146,12 +147,11 @@ def _safe(x: jax.Array) -> jax.Array:
 # (K, *pix); a = |d|^2. Each returns t (K, *pix) in units of |d|, inf where the ray misses.
 
 
-def _hit_plane(o, d, s, a):
-    del a
+def _hit_plane(o, d, s, _a):
     t = -o[2] / _safe(d[2])
     ok = (d[2] <= -MINVAL) & (t >= 0)
-    for a in (0, 1):  # finite rectangle when size > 0
-        ok &= (s[a] <= 0) | (jnp.abs(o[a] + t * d[a]) <= s[a])
+    for k in (0, 1):  # finite rectangle when size > 0
+        ok &= (s[k] <= 0) | (jnp.abs(o[k] + t * d[k]) <= s[k])
     return jnp.where(ok, t, jnp.inf)
 
 
@@ -176,8 +176,7 @@ def _hit_capsule(o, d, s, a):
     return x
 
 
-def _hit_box(o, d, s, a):
-    del a
+def _hit_box(o, d, s, _a):
     tn, tf = None, None
     for k in range(3):
         inv = 1.0 / _safe(d[k])
@@ -245,7 +244,7 @@ def _cast(geom_xpos, geom_xmat, table, origin, local_dirs, norm2, pix_shape, chu
     return t_best, id_best
 
 
-def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk: int | None = 8):
+def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk: int | None = 1):
     """Nearest visible geom along rays from one origin.
 
     Args:
@@ -333,7 +332,7 @@ def _texture(q, in_face, tex):
     return 1.0 - jnp.clip(contrast, 0.0, 1.0) * pattern
 
 
-def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=8):
+def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=1):
     """Renders one room.
 
     Args:
@@ -342,7 +341,8 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
       table: GeomTable of this room (no room axis).
       pose: (5,) camera pose ``(x, y, z, yaw, pitch)``.
       cfg: static camera configuration.
-      chunk: static geoms per scan step (None: whole geom type at once).
+      chunk: static geoms per scan step (None: whole geom type at once); 1, a plain scan
+        over geoms, was fastest on CPU (``eval.bench_render --chunks``).
 
     Returns:
       dict with depth (H, W) float32 metres along the ray (``max_range`` on a miss),
@@ -383,7 +383,7 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
     }
 
 
-def render_batch(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=8):
+def render_batch(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=1):
     """Renders B rooms: ``vmap(render, in_axes=(0, 0, table_axes(table), 0, None))``.
 
     Args:

@@ -162,13 +162,13 @@ class SceneTasks:
         dz = np.array([abs(s.z - z0) for s in surfaces])
         centres = np.array([(s.rect[:2] + s.rect[2:]) / 2 for s in surfaces])
         far = np.linalg.norm(centres - surfaces[k0].rect[:2] / 2 - surfaces[k0].rect[2:] / 2, axis=1)
-        w = np.sqrt(area) * np.exp(-dz / 0.3) * np.exp(-far / 3.0)
+        w = np.sqrt(area) * np.exp(-dz / 0.22) * np.exp(-far / 3.0)
         w[k0] = 0.0
         fits = np.array([2 * inst.half_extents[2] <= s.clearance for s in surfaces])
         w = np.where(fits, w, 0.0)
         # RoomR moves about a sixth of its objects by under 0.5 m: a local move on the same
         # surface; otherwise another surface, preferring ones of similar height.
-        local = rng.uniform() < 0.25 or w.sum() == 0
+        local = rng.uniform() < 0.3 or w.sum() == 0
         w = w / max(w.sum(), 1e-12)
         aabbs = self._object_aabbs(qpos, skip={i})
         a = self.layout.obj_qpos[i]

@@ -92,7 +92,7 @@ class _Writer:
             pose = (f'pos="{_fmt(self.f["geom_pos"][g])}" quat="{_fmt(self.f["geom_quat"][g])}" '
                     f'rgba="{_fmt(self.f["geom_rgba"][g])}"')
         return (f'<geom name="{name}" type="{gtype}" size="{size}" {pose} contype="{contype}" '
-                f'conaffinity="{conaff}" material="mat" {extra}/>')
+                f'conaffinity="{conaff}" {extra}/>')
 
     def body_open(self, name, default_pos):
         b = self.body
@@ -145,7 +145,7 @@ def template_xml(family: str, fields: dict | None = None, keyframes: dict | None
     <numeric name="max_geom_pairs" data="{4 * cap.objects}"/>
     <numeric name="max_contact_points" data="{8 * cap.objects}"/>
   </custom>
-  <asset><material name="mat"/></asset>
+  <asset><material name="mat"/></asset>  <!-- mjx.ray needs a material to exist -->
   <default><geom density="300" solref="0.01 1" friction="0.9 0.01 0.001"/></default>
   <worldbody>
     {nl.join(body)}

@@ -129,7 +129,7 @@ def _time(fn, args, reps: int) -> tuple[float, float]:
     return first, statistics.median(times)
 
 
-def run(batch: int, resolution: int, reps: int = 5, chunks=(8,), scene_fn=default_scene,
+def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=default_scene,
         seed: int = 0, skip_ref: bool = False) -> dict:
     """Times both paths on one batch; returns the result record."""
     scene = scene_fn(batch, seed)
@@ -174,7 +174,7 @@ def main(argv=None) -> dict:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--resolution", type=int, default=64)
     p.add_argument("--reps", type=int, default=5)
-    p.add_argument("--chunks", type=lambda s: [_chunk(x) for x in s.split(",")], default=[8],
+    p.add_argument("--chunks", type=lambda s: [_chunk(x) for x in s.split(",")], default=[1, 8],
                    help="comma list of fast-path chunk sizes ('none' = whole type at once)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-ref", action="store_true")

@@ -228,13 +228,46 @@ def test_hidden_geoms_are_in_view():
     m.geom_rgba[[GID["ghost"], GID["parked"]], 3] = 1.0
     _, ids = _mj_ray_image(m, _forward(m, QPOS[0]), POSES[0], RES)
     assert (ids == GID["ghost"]).sum() > 10 and (ids == GID["parked"]).sum() > 5
-    # C mj_ray skips alpha-0 geoms without a material, but uses the material's alpha if any.
-    xml = ROOM.replace('rgba="1 0 0 0"/>', 'rgba="1 0 0 0" material="unused"/>')
-    m2 = mujoco.MjModel.from_xml_string(xml)
-    _, ids2 = _mj_ray_image(m2, _forward(m2, QPOS[0]), POSES[0], RES)
-    assert (ids2 == GID["ghost"]).sum() > 10
-    table = geom_table_from_model(m2)
-    assert float(table.rgba[GID["ghost"], 3]) == 1.0  # material colour resolved
+
+
+def test_geoms_with_materials():
+    """Every geom with a material (as the room template does): parking goes through active.
+
+    C mj_ray then tests the material's alpha, not the geom's: the alpha-0 ghost is hit.
+    render_ref(active=...) detaches the material of inactive geoms, so parked geoms vanish.
+    """
+    xml = ROOM.replace('<material name="unused"/>', '<material name="mat" rgba="1 1 1 1"/>')
+    xml = xml.replace("<geom ", '<geom material="mat" ')
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = _forward(m, QPOS[0])
+    _, ids = _mj_ray_image(m, d, POSES[0], RES)
+    assert (ids == GID["ghost"]).sum() > 10 and (ids == GID["parked"]).sum() > 5
+    m_c = mujoco.MjModel.from_xml_string(xml)
+    m_c.geom_matid[GID["parked"]], m_c.geom_rgba[GID["parked"], 3] = -1, 0.0
+    depth_c, ids_c = _mj_ray_image(m_c, d, POSES[0], RES)
+    mx = mjx.put_model(m)
+    ref = jax.jit(lambda dx, p, a: render_ref(mx, dx, p, CFG, active=a))(
+        mjx.put_data(m, d), jnp.asarray(POSES[0]), jnp.asarray(ACTIVE))
+    np.testing.assert_array_equal(np.asarray(ref["geom_id"]), ids_c)
+    np.testing.assert_allclose(np.asarray(ref["depth"]), depth_c, atol=1e-4)
+    # Fast path: MuJoCo's visual colour (a non-default geom rgba overrides the material), so
+    # the ghost keeps alpha 0 and stays invisible; elsewhere it agrees with mj_ray.
+    table = geom_table_from_model(m, active=ACTIVE)
+    np.testing.assert_allclose(table.rgba, m.geom_rgba)
+    out = _fast(d.geom_xpos, d.geom_xmat, table, jnp.asarray(POSES[0]), CFG)
+    fast_ids = np.asarray(out["geom_id"])
+    assert not (fast_ids == GID["ghost"]).any() and not (fast_ids == GID["parked"]).any()
+    m_c.geom_matid[GID["ghost"]] = -1
+    _, ids_c2 = _mj_ray_image(m_c, d, POSES[0], RES)
+    off = ~_edges(ids_c2)
+    np.testing.assert_array_equal(fast_ids[off], ids_c2[off])
+    # A geom left at the default rgba takes its material's colour.
+    m2 = mujoco.MjModel.from_xml_string(
+        '<mujoco><asset><material name="m" rgba="0.1 0.2 0.3 1"/></asset><worldbody>'
+        '<geom type="sphere" size="1" material="m"/><geom type="sphere" size="1"/>'
+        "</worldbody></mujoco>")
+    np.testing.assert_allclose(geom_table_from_model(m2).rgba,
+                               [[0.1, 0.2, 0.3, 1.0], [0.5, 0.5, 0.5, 1.0]], atol=1e-7)
 
 
 def test_rays_from_inside_geoms(scene):
@@ -261,6 +294,18 @@ def test_rays_from_inside_geoms(scene):
     out = _fast(d.geom_xpos, d.geom_xmat, table, below, CFG)
     assert not (ids_c == GID["floor"]).any()
     np.testing.assert_array_equal(np.asarray(out["geom_id"]), ids_c)
+
+
+@pytest.mark.parametrize("chunk", [4, None])
+def test_chunked_broadcast_matches_scan(scene, chunk):
+    m_c, _, table, _ = scene
+    d = _forward(m_c, QPOS[1])
+    pose = jnp.asarray(POSES[0])
+    fn = jax.jit(render, static_argnames="chunk")
+    a = fn(d.geom_xpos, d.geom_xmat, table, pose, CFG, chunk=chunk)
+    b = _fast(d.geom_xpos, d.geom_xmat, table, pose, CFG)
+    np.testing.assert_array_equal(a["geom_id"], b["geom_id"])
+    np.testing.assert_allclose(a["depth"], b["depth"], atol=1e-6)
 
 
 def test_shading_differs_between_faces(scene):

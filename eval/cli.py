@@ -1,0 +1,93 @@
+"""The `cavr` console script: parses arguments and delegates; user mistakes get one sentence."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+class UsageError(ValueError):
+    """A bad argument; the message is one sentence naming the value and what is allowed."""
+
+
+def _nonneg_int(name):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got '{text}'") from None
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be a positive integer, got {v}")
+        return v
+    return parse
+
+
+def _add_dataset_args(p, episodes_default=None):
+    p.add_argument("--dataset", default="roomr", help="task family: roomr or mrmir (default roomr)")
+    p.add_argument("--split", default="test", help="train, val or test (default test)")
+    p.add_argument("--episodes", type=_nonneg_int("--episodes"), default=episodes_default,
+                   help="first N episodes of the split (default: %(default)s; none = all)")
+    p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cavr", description="cavr-jax: batched two-phase room "
+                                     "rearrangement (simulator, CAVR agent, evaluation).")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    g = sub.add_parser("generate", help="generate a dataset split into a folder")
+    _add_dataset_args(g)
+    g.add_argument("--out", required=True, help="output folder")
+    g.add_argument("--workers", type=_nonneg_int("--workers"), default=None,
+                   help="processes (default: all cores for large splits)")
+
+    s = sub.add_parser("dataset-stats", help="task-distribution statistics of a split")
+    _add_dataset_args(s, episodes_default=None)
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+
+    e = sub.add_parser("eval", help="evaluate an agent on a split (RoomR metrics)")
+    _add_dataset_args(e, episodes_default=20)
+    e.add_argument("--agent", default="null", help="agent to run (default null: the RoomR "
+                   "do-nothing baseline; the CAVR agent lands with the agent issues)")
+    e.add_argument("--out", default="runs/eval", help="run folder (default runs/eval)")
+    e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "generate":
+            from eval import commands
+            return commands.generate(args)
+        if args.command == "dataset-stats":
+            from eval import commands
+            return commands.dataset_stats(args)
+        if args.command == "eval":
+            from eval import evaluate
+            return evaluate.run(args)
+    except (UsageError, ValueError, OSError) as err:
+        from envs.dataset import DatasetError
+        if not isinstance(err, (UsageError, DatasetError, OSError)):
+            raise
+        msg = str(err) if not isinstance(err, OSError) else f"{err.strerror}: '{err.filename}'."
+        print(f"cavr {args.command}: {msg}", file=sys.stderr)
+        return 2
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+def write_json_atomic(path: str, obj) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=2, sort_keys=True)
+        fh.write("\n")
+    os.replace(tmp, path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,51 @@
+"""Where evaluation gets its episodes: a dataset folder, or generated once into a cache."""
+
+from __future__ import annotations
+
+import os
+
+from tqdm import tqdm
+
+from envs import dataset as ds
+
+
+def cache_dir() -> str:
+    return os.environ.get("CAVR_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "cavr"))
+
+
+def check_writable(folder: str) -> None:
+    """Fails early (OSError) when `folder` cannot be created or written."""
+    os.makedirs(folder, exist_ok=True)
+    probe = os.path.join(folder, ".cavr-write-probe")
+    with open(probe, "w") as fh:
+        fh.write("")
+    os.remove(probe)
+
+
+def generate_with_progress(family, split, episodes, seed, workers=None):
+    n = ds.check_request(family, split, episodes)
+    with tqdm(total=n, desc=f"generate {family}/{split}", unit="ep", leave=False) as bar:
+        return ds.generate(family, split, episodes, seed, workers=workers, progress=bar.update)
+
+
+def get_dataset(family, split, episodes, seed, data=None):
+    """(arrays, manifest) from `data` if given, else from the cache (generating it once)."""
+    if data:
+        arrays, manifest = ds.load(data)
+        if episodes is not None and episodes > manifest["num_episodes"]:
+            raise ds.DatasetError(f"--episodes {episodes} exceeds the {manifest['num_episodes']} "
+                                  f"episodes in '{data}'.")
+        return arrays, manifest
+    n = ds.check_request(family, split, episodes)
+    folder = os.path.join(cache_dir(), f"{family}-{split}-seed{seed}-n{n}-v{ds.GENERATOR_VERSION}")
+    if os.path.exists(os.path.join(folder, "manifest.json")):
+        try:
+            return ds.load(folder)
+        except ds.DatasetError:
+            pass  # stale or damaged cache entry: regenerate it
+    arrays, manifest = generate_with_progress(family, split, n, seed)
+    try:
+        ds.write(folder, arrays, manifest)
+    except OSError:
+        pass  # a read-only cache is not an error
+    return arrays, manifest

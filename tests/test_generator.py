@@ -1,0 +1,117 @@
+"""Scene generator, object library, template slots and the batched MJX model."""
+
+import hashlib
+
+import jax
+import numpy as np
+import pytest
+
+from envs import dataset as ds
+from envs import mjx_model, objects, template
+from envs.fields import scene_fields
+from envs.scene import CAPACITY, generate_scene
+
+
+def test_object_library_has_20_families_of_mjx_safe_parts():
+    assert objects.NUM_FAMILIES >= 20
+    m, lay = template.template_model("roomr")
+    used = {int(m.geom_type[g]) for g in lay.obj_parts.ravel()}
+    assert used <= {int(mujoco_t) for mujoco_t in (
+        template.mujoco.mjtGeom.mjGEOM_BOX, template.mujoco.mjtGeom.mjGEOM_SPHERE,
+        template.mujoco.mjtGeom.mjGEOM_CAPSULE)}
+    rng = np.random.default_rng(0)
+    for fam in range(objects.NUM_FAMILIES):
+        a, b = objects.sample_instance(rng, fam), objects.sample_instance(rng, fam)
+        assert a.active.any()
+        assert np.all(a.half_extents > 0)
+        # instances of a family differ in size or colour
+        assert not (np.allclose(a.size, b.size) and np.allclose(a.rgba, b.rgba))
+
+
+@pytest.mark.parametrize("family", ["roomr", "mrmir"])
+def test_scenes_respect_capacity_and_ranges(family):
+    rng = np.random.default_rng(7)
+    cap = CAPACITY[family]
+    areas, counts = [], []
+    for _ in range(12):
+        s = generate_scene(rng, family)
+        assert len(s.plan.walls) <= cap.walls and len(s.boxes) <= cap.boxes
+        assert cap.min_objects <= len(s.objects) <= cap.max_objects
+        areas.append(s.plan.area)
+        counts.append(len(s.objects))
+        if family == "mrmir":
+            fams = [o.family for o in s.objects]
+            assert max(np.bincount(fams)) >= 2  # a multi-instance family
+    if family == "roomr":
+        assert 9.0 <= min(areas) and max(areas) <= 60.0
+    else:
+        assert 2 <= max(generate_scene(rng, family).plan.num_rooms for _ in range(4))
+
+
+def test_same_seed_same_bytes(tmp_path):
+    a1, m1 = ds.generate("roomr", "val", episodes=3, seed=5, workers=1)
+    a2, m2 = ds.generate("roomr", "val", episodes=3, seed=5, workers=1)
+    ds.write(tmp_path / "a", a1, m1)
+    ds.write(tmp_path / "b", a2, m2)
+    for name in ("episodes.npz", "manifest.json"):
+        h1 = hashlib.sha256((tmp_path / "a" / name).read_bytes()).hexdigest()
+        h2 = hashlib.sha256((tmp_path / "b" / name).read_bytes()).hexdigest()
+        assert h1 == h2
+    a3, _ = ds.generate("roomr", "val", episodes=3, seed=6, workers=1)
+    assert not np.array_equal(a1["goal_qpos"], a3["goal_qpos"])
+
+
+def test_splits_use_disjoint_seeds():
+    a, _ = ds.generate("roomr", "train", episodes=1, seed=0, workers=1)
+    b, _ = ds.generate("roomr", "test", episodes=1, seed=0, workers=1)
+    assert not np.array_equal(a["geom_size"], b["geom_size"])
+
+
+def test_one_compiled_program_serves_every_episode(roomr_small):
+    arrays, _ = roomr_small
+    fn = mjx_model.batched_kinematics("roomr")
+    traces = []
+    inner = fn.__wrapped__ if hasattr(fn, "__wrapped__") else None
+    del inner
+
+    def fields_of(rows):
+        s = arrays["scene_index"][rows]
+        return mjx_model.device_fields({k: arrays[k][s] for k in mjx_model.MODEL_FIELDS})
+
+    rows_a, rows_b = np.array([0, 1]), np.array([55, 59])  # different scenes
+    before = fn._cache_size()
+    xa = fn(fields_of(rows_a), arrays["start_qpos"][rows_a])
+    xb = fn(fields_of(rows_b), arrays["start_qpos"][rows_b])
+    assert fn._cache_size() - before == 1
+    traces.append(1)
+    assert not np.allclose(np.asarray(xa[0]), np.asarray(xb[0]))
+    # MJX kinematics agrees with MuJoCo's C kinematics of the standalone scene
+    e = 55
+    s = arrays["scene_index"][e]
+    f = {k: arrays[k][s] for k in ds.SCENE_KEYS}
+    xpos_c, xmat_c = mjx_model.c_kinematics("roomr", f, arrays["start_qpos"][e].astype(float))
+    np.testing.assert_allclose(np.asarray(xb[0][0]), xpos_c, atol=2e-4)
+    np.testing.assert_allclose(np.asarray(xb[1][0]), xmat_c, atol=2e-4)
+
+
+def test_unused_slots_are_parked_and_invisible(roomr_small):
+    arrays, _ = roomr_small
+    _, lay = template.template_model("roomr")
+    rgba = arrays["geom_rgba"][0]
+    valid = arrays["obj_valid"][0]
+    for i in np.flatnonzero(~valid):
+        assert np.all(rgba[lay.obj_parts[i], 3] == 0)
+        a = lay.obj_qpos[i]
+        assert np.linalg.norm(arrays["start_qpos"][0, a:a + 2]) > 100  # far from every room
+    assert np.all(rgba[lay.obj_collision, 3] == 0)  # collision boxes are never drawn
+
+
+def test_scene_fields_fill_the_template():
+    rng = np.random.default_rng(3)
+    s = generate_scene(rng, "roomr")
+    f = scene_fields(s, rng).as_dict()
+    _, lay = template.template_model("roomr")
+    assert f["obj_valid"].sum() == len(s.objects)
+    assert f["open_valid"].sum() == len(s.openables)
+    np.testing.assert_allclose(f["geom_size"][lay.obj_collision[0]], s.objects[0].half_extents)
+    assert jax.tree_util.tree_structure(f)  # plain dict of arrays
