@@ -219,10 +219,17 @@ def _sinkhorn(w, pair, wmin, scale, iters, tau_start, tau_end, swaps):
 
 
 def _auction(w, pair, wmin, scale, eps_start, eps_end, theta, max_rounds):
-    """Forward auction on the square (n, n) padding, valid weights >= 1, padding weight 0."""
+    """Forward auction on the square (n, n) padding, valid weights >= 1, padding weight 0.
+
+    The larger side bids (a wide problem is transposed): identical all-zero dummy bidders
+    collide in Jacobi rounds, and measured rounds are about halved this way.
+    """
     r, c = w.shape
     n = max(r, c)
     ben = _square(w, pair, wmin, scale, 1.0)
+    wide = r < c
+    if wide:
+        ben = ben.T
     eps_end = jnp.asarray(eps_end, jnp.float32) / n
 
     def bid_round(price, owner, eps):
@@ -266,12 +273,15 @@ def _auction(w, pair, wmin, scale, eps_start, eps_end, theta, max_rounds):
         jnp.asarray(eps_start, jnp.float32),
         jnp.asarray(0, jnp.int32),
     )
-    _, owner, _, _ = jax.lax.while_loop(cond, body, s0)
-    r2c = (
-        jnp.full((n + 1,), -1, jnp.int32)
-        .at[jnp.where(owner >= 0, owner, n)]
-        .set(jnp.arange(n, dtype=jnp.int32))[:r]
-    )
+    _, owner, _, _ = jax.lax.while_loop(cond, body, s0)  # owner: object -> bidder
+    if wide:
+        r2c = owner[:r]
+    else:
+        r2c = (
+            jnp.full((n + 1,), -1, jnp.int32)
+            .at[jnp.where(owner >= 0, owner, n)]
+            .set(jnp.arange(n, dtype=jnp.int32))[:r]
+        )
     r2c = jnp.where((r2c >= 0) & (r2c < c), r2c, -1)
     r2c = jnp.where(r2c >= 0, jnp.where(pair[jnp.arange(r), jnp.maximum(r2c, 0)], r2c, -1), -1)
     # If the round bound was hit, complete greedily (still one-to-one, still max-cardinality).
