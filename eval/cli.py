@@ -8,8 +8,7 @@ import os
 import sys
 
 
-class UsageError(ValueError):
-    """A bad argument; the message is one sentence naming the value and what is allowed."""
+from eval.errors import UsageError
 
 
 def _nonneg_int(name):
@@ -54,6 +53,17 @@ def build_parser() -> argparse.ArgumentParser:
                    "do-nothing baseline; the CAVR agent lands with the agent issues)")
     e.add_argument("--out", default="runs/eval", help="run folder (default runs/eval)")
     e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+
+    r = sub.add_parser("render", help="render one episode's start view and write what checks it")
+    r.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
+    r.add_argument("--split", default="val", help="train, val or test (default val)")
+    r.add_argument("--episode", type=int, required=True, help="episode id within the split")
+    r.add_argument("--stage", default="walkthrough", help="walkthrough or unshuffle")
+    r.add_argument("--resolution", type=int, default=128, help="image side in pixels (128)")
+    r.add_argument("--fovy", type=float, default=90.0, help="vertical field of view, deg (90)")
+    r.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+    r.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    r.add_argument("--out", required=True, help="output folder")
     return parser
 
 
@@ -70,6 +80,9 @@ def main(argv=None) -> int:
         if args.command == "eval":
             from eval import evaluate
             return evaluate.run(args)
+        if args.command == "render":
+            from eval import render_cmd
+            return render_cmd.run(args)
     except (UsageError, ValueError, OSError) as err:
         from envs.dataset import DatasetError
         if not isinstance(err, (UsageError, DatasetError, OSError)):

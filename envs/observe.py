@@ -1,0 +1,55 @@
+"""Rendering a family's rooms: template kinematics (MJX) followed by the fused ray caster."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import mjx_model
+from envs import navigation as nav
+from envs import template as tp
+from envs.camera import CameraConfig
+from envs.render import GeomTable, geom_table_from_model, render
+
+RENDER_FIELDS = ("geom_size", "geom_rgba", "geom_texture")
+
+
+def agent_pose(agent_start) -> np.ndarray:
+    """(i, j, heading) lattice start -> pose (x, y, z, yaw, pitch), float32."""
+    i, j, h = (int(v) for v in np.asarray(agent_start))
+    return np.array([nav.LATTICE * i, nav.LATTICE * j, nav.CAMERA_HEIGHT, h * np.pi / 2, 0.0],
+                    np.float32)
+
+
+def room_table(family: str, fields: dict) -> GeomTable:
+    """The renderer's geom table for one room (or a batch, with a leading axis)."""
+    m, lay = tp.template_model(family)
+    rgba = jnp.asarray(fields["geom_rgba"], jnp.float32)
+    is_col = np.zeros(m.ngeom, bool)
+    is_col[lay.obj_collision] = True
+    active = (rgba[..., 3] > 0) & ~jnp.asarray(is_col)
+    return geom_table_from_model(m, texture=fields["geom_texture"], active=active,
+                                 size=fields["geom_size"], rgba=rgba)
+
+
+def render_room(family: str, cfg: CameraConfig, fields: dict, qpos: jax.Array,
+                pose: jax.Array) -> dict:
+    """One room's RGB-D frame at `pose`: {depth, rgb, geom_id, normal}."""
+    xpos, xmat, _ = mjx_model.kinematics(mjx_model.template(family), fields, qpos)
+    return render(xpos, xmat, room_table(family, fields), pose, cfg)
+
+
+@functools.lru_cache(maxsize=None)
+def batched_render(family: str, cfg: CameraConfig):
+    """jit(vmap(render_room)) over rooms for a family and camera."""
+    return jax.jit(jax.vmap(functools.partial(render_room, family, cfg)))
+
+
+def device_fields(fields: dict) -> dict:
+    """Model and render fields of one room or a batch as float32 device arrays."""
+    out = mjx_model.device_fields(fields)
+    out["geom_texture"] = jnp.asarray(np.asarray(fields["geom_texture"]), jnp.float32)
+    return out

@@ -1,0 +1,117 @@
+"""The ray caster on generated rooms against MuJoCo's own mj_ray, and `cavr render`."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs import dataset as ds
+from envs import observe
+from envs import template as tp
+from envs.camera import CameraConfig
+
+RES = 20
+
+
+def _mj_ray_depth(m, d, pos, rot, res, fovy, max_range):
+    f = (res / 2) / np.tan(np.deg2rad(fovy) / 2)
+    depth = np.zeros((res, res))
+    ids = np.zeros((res, res), int)
+    gid = np.zeros(1, np.int32)
+    for i in range(res):
+        for j in range(res):
+            v = rot @ np.array([j + 0.5 - res / 2, -(i + 0.5 - res / 2), -f])
+            t = mujoco.mj_ray(m, d, pos, v / np.linalg.norm(v), None, 1, -1, gid)
+            depth[i, j] = max_range if t < 0 or t > max_range else t
+            ids[i, j] = gid[0] if t >= 0 else -1
+    return depth, ids
+
+
+def _off_edge(ids):
+    pad = np.pad(ids, 1, mode="edge")
+    same = np.ones_like(ids, bool)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            same &= pad[1 + di:1 + di + ids.shape[0], 1 + dj:1 + dj + ids.shape[1]] == ids
+    return same
+
+
+def test_fast_path_matches_mj_ray_on_generated_rooms(roomr_small):
+    arrays, _ = roomr_small
+    cfg = CameraConfig(resolution=RES)
+    fn = observe.batched_render("roomr", cfg)
+    # walkthrough and unshuffle of an episode with an openness change, and one with moves
+    cases = []
+    for e in (1, 2, 55):
+        f = ds.episode_fields(arrays, e)
+        for q in (f["goal_qpos"], f["start_qpos"]):
+            for yaw_step in (0, 1, 2, 3):
+                pose = observe.agent_pose(f["agent_start"])
+                pose[3] = yaw_step * np.pi / 2
+                pose[4] = -np.pi / 6 if yaw_step % 2 else 0.0  # look down at shelves too
+                cases.append((f, q, pose))
+    batch = {k: jnp.stack([observe.device_fields(c[0])[k] for c in cases])
+             for k in observe.device_fields(cases[0][0])}
+    out = fn(batch, jnp.asarray(np.stack([c[1] for c in cases]), jnp.float32),
+             jnp.asarray(np.stack([c[2] for c in cases])))
+    depth = np.asarray(out["depth"])
+    assert np.all(np.isfinite(depth)) and np.all(depth > 0)
+    assert np.all(depth <= cfg.max_range)
+    total_off, total = 0, 0
+    for k, (f, q, pose) in enumerate(cases):
+        m = mujoco.MjModel.from_xml_string(tp.template_xml("roomr", f))
+        d = mujoco.MjData(m)
+        d.qpos[:] = q
+        mujoco.mj_forward(m, d)
+        from envs.camera import camera_rotation
+        rot = np.asarray(camera_rotation(jnp.asarray(pose)), float)
+        ref, ids = _mj_ray_depth(m, d, pose[:3].astype(float), rot, RES, cfg.fovy_deg,
+                                 cfg.max_range)
+        off = _off_edge(ids)
+        np.testing.assert_allclose(depth[k][off], ref[off], atol=1e-4)
+        total_off += off.sum()
+        total += off.size
+    assert total_off / total > 0.6
+
+
+def test_render_command_writes_checkable_files(tmp_path, roomr_small):
+    arrays, manifest = roomr_small
+    data = tmp_path / "data"
+    ds.write(data, arrays, manifest)
+    out = tmp_path / "view"
+    r = subprocess.run([sys.executable, "-m", "eval.cli", "render", "--data", str(data),
+                        "--split", "val", "--episode", "3", "--stage", "unshuffle",
+                        "--resolution", "16", "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    for name in ("scene.xml", "camera.json", "depth.npy", "rgb.png", "objects.json"):
+        assert (out / name).exists()
+    cam = json.loads((out / "camera.json").read_text())
+    m = mujoco.MjModel.from_xml_path(str(out / "scene.xml"))
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("state").id)
+    mujoco.mj_forward(m, d)
+    ref, ids = _mj_ray_depth(m, d, np.array(cam["position"]), np.array(cam["rotation"]),
+                             cam["height"], cam["fovy_deg"], cam["max_range"])
+    depth = np.load(out / "depth.npy", allow_pickle=False)
+    off = _off_edge(ids)
+    np.testing.assert_allclose(depth[off], ref[off], atol=1e-4)
+    objs = json.loads((out / "objects.json").read_text())
+    energies = [o["energy"] for o in objs["objects"]]
+    assert abs(sum(energies) - float(arrays["start_energy"][3])) < 1e-4
+    for o in objs["objects"]:
+        assert np.asarray(o["goal_corners"]).shape == (8, 3)
+        if o["energy"] == 0 and o["pickupable"]:
+            np.testing.assert_allclose(o["goal_corners"], o["current_corners"], atol=0.02)
+    bad = subprocess.run([sys.executable, "-m", "eval.cli", "render", "--data", str(data),
+                          "--episode", "999999", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--episode must be between" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "eval.cli", "render", "--episode", "0",
+                          "--resolution", "0", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--resolution" in bad.stderr
+    assert not os.path.exists(tmp_path / "x" / "depth.npy")
