@@ -54,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default="runs/eval", help="run folder (default runs/eval)")
     e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
 
+    sub.add_parser("bench", help="benchmarks: cavr bench render --batch B --resolution R --json")
     r = sub.add_parser("render", help="render one episode's start view and write what checks it")
     r.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
     r.add_argument("--split", default="val", help="train, val or test (default val)")
@@ -68,6 +69,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:
+        from eval import bench
+        try:
+            return bench.main(argv[1:])
+        except UsageError as err:
+            print(f"cavr bench: {err}", file=sys.stderr)
+            return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

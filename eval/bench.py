@@ -1,0 +1,68 @@
+"""`cavr bench ...`: benchmarks that print and write JSON (never tests).
+
+`cavr bench render --batch B --resolution R [--json PATH]` renders the `roomr` template (a
+generated scene, rooms differing in configuration and camera pose) with the fused fast path
+and with the vmapped `mjx.ray` reference in the same run, and reports frames/s and the ratio.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from envs import dataset as ds
+from envs import template as tp
+from eval import bench_render
+
+
+def roomr_scene(batch: int, seed: int = 0) -> bench_render.BenchScene:
+    """A generated roomr scene; rooms differ in their shuffled state and camera pose."""
+    arrays, _ = ds.generate("roomr", "val", episodes=8, seed=seed, workers=1)
+    f = ds.episode_fields(arrays, 0)
+    m = tp.template_model("roomr")[0]
+    model = __import__("mujoco").MjModel.from_xml_string(tp.template_xml("roomr", f))
+    rng = np.random.default_rng(seed)
+    rows = rng.integers(0, len(arrays["start_qpos"]), batch)
+    qpos = arrays["start_qpos"][rows].astype(np.float64)
+    starts = arrays["agent_start"][rows]
+    poses = np.stack([0.25 * starts[:, 0], 0.25 * starts[:, 1], np.full(batch, 1.5),
+                      rng.integers(0, 4, batch) * (np.pi / 2),
+                      rng.integers(-2, 2, batch) * (np.pi / 6)], 1).astype(np.float32)
+    active = f["geom_rgba"][:, 3] > 0
+    active[tp.template_model("roomr")[1].obj_collision] = False
+    del m
+    return bench_render.BenchScene(model, qpos, poses, geom_size=f["geom_size"][None].repeat(
+        batch, 0).astype(np.float32), texture=f["geom_texture"].astype(np.float32),
+        active=active)
+
+
+def main(argv) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="cavr bench")
+    sub = p.add_subparsers(dest="what", required=True)
+    r = sub.add_parser("render", help="frames/s of the fast path and the mjx.ray reference")
+    r.add_argument("--batch", type=int, default=64)
+    r.add_argument("--resolution", type=int, default=64)
+    r.add_argument("--reps", type=int, default=5)
+    r.add_argument("--chunks", default="1", help="comma-separated fast-path chunk sizes")
+    r.add_argument("--skip-ref", action="store_true")
+    r.add_argument("--json", default=None, help="also write the record here")
+    a = p.parse_args(argv)
+    if a.batch <= 0 or a.resolution <= 0:
+        from eval.errors import UsageError
+        raise UsageError(f"--batch and --resolution must be positive, got {a.batch} and "
+                         f"{a.resolution}.")
+    chunks = tuple(None if c.lower() == "none" else int(c) for c in a.chunks.split(","))
+    rec = bench_render.run(a.batch, a.resolution, a.reps, chunks, scene_fn=roomr_scene,
+                           skip_ref=a.skip_ref)
+    rec["scene"] = "roomr template (generated val scene 0)"
+    print(json.dumps(rec))
+    if a.json:
+        tmp = a.json + ".tmp"
+        with open(tmp, "w") as fh:
+            json.dump(rec, fh, indent=2)
+        os.replace(tmp, a.json)
+    return 0
