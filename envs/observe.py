@@ -35,17 +35,21 @@ def room_table(family: str, fields: dict) -> GeomTable:
                                  size=fields["geom_size"], rgba=rgba)
 
 
-def render_room(family: str, cfg: CameraConfig, fields: dict, qpos: jax.Array,
+def render_room(family: str, cfg: CameraConfig, mx, fields: dict, qpos: jax.Array,
                 pose: jax.Array) -> dict:
-    """One room's RGB-D frame at `pose`: {depth, rgb, geom_id, normal}."""
-    xpos, xmat, _ = mjx_model.kinematics(mjx_model.template(family), fields, qpos)
+    """One room's RGB-D frame at `pose`: {depth, rgb, geom_id, normal}.
+
+    `mx` is `mjx_model.template(family)`, fetched outside any trace (it is cached).
+    """
+    xpos, xmat, _ = mjx_model.kinematics(mx, fields, qpos)
     return render(xpos, xmat, room_table(family, fields), pose, cfg)
 
 
 @functools.lru_cache(maxsize=None)
 def batched_render(family: str, cfg: CameraConfig):
     """jit(vmap(render_room)) over rooms for a family and camera."""
-    return jax.jit(jax.vmap(functools.partial(render_room, family, cfg)))
+    mx = mjx_model.template(family)
+    return jax.jit(jax.vmap(functools.partial(render_room, family, cfg, mx)))
 
 
 def device_fields(fields: dict) -> dict:

@@ -8,11 +8,11 @@ and with the vmapped `mjx.ray` reference in the same run, and reports frames/s a
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 
 from envs import dataset as ds
+from eval.files import write_json_atomic
 from envs import template as tp
 from eval import bench_render
 
@@ -61,8 +61,5 @@ def main(argv) -> int:
     rec["scene"] = "roomr template (generated val scene 0)"
     print(json.dumps(rec))
     if a.json:
-        tmp = a.json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(rec, fh, indent=2)
-        os.replace(tmp, a.json)
+        write_json_atomic(a.json, rec)
     return 0

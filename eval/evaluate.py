@@ -21,7 +21,7 @@ import numpy as np
 from envs import metrics as mt
 from envs import template as tp
 from envs import truth
-from eval.cli import write_json_atomic
+from eval.files import write_json_atomic
 from eval.errors import UsageError
 from eval.datasets import check_writable, get_dataset
 

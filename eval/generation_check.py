@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from envs import dataset as ds
+from eval.files import write_json_atomic
 from envs import template as tp
 
 
@@ -60,10 +61,7 @@ def main(argv=None) -> int:
               "workers": a.workers or os.cpu_count(), **totals}
     print(json.dumps(result))
     if a.json:
-        tmp = a.json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(result, fh, indent=2)
-        os.replace(tmp, a.json)
+        write_json_atomic(a.json, result)
     return 0
 
 

@@ -22,6 +22,7 @@ from envs import template as tp
 from envs.camera import CameraConfig, camera_rotation
 from envs.tasks import energies
 from eval.errors import UsageError
+from eval.files import write_bytes_atomic
 from eval.datasets import check_writable, get_dataset
 
 STAGES = ("walkthrough", "unshuffle")
@@ -43,13 +44,6 @@ def _corners(lay, fields, family, qpos):
 
 def jax_vmap_corners(c, r, h):
     return jax.vmap(mt.box_corners)(c, r, h)
-
-
-def _write(path, payload: bytes):
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as fh:
-        fh.write(payload)
-    os.replace(tmp, path)
 
 
 def run(args) -> int:
@@ -80,7 +74,7 @@ def run(args) -> int:
     depth = np.asarray(frame["depth"][0], np.float32)
     rgb = np.asarray(frame["rgb"][0], np.uint8)
 
-    _write(os.path.join(args.out, "scene.xml"),
+    write_bytes_atomic(os.path.join(args.out, "scene.xml"),
            tp.template_xml(family, f, keyframes={"state": cur_q.astype(float)}).encode())
     camera = {"position": pose[:3].tolist(),
               "rotation": np.asarray(camera_rotation(jnp.asarray(pose))).tolist(),
@@ -89,9 +83,9 @@ def run(args) -> int:
               "depth": "ray", "max_range": cfg.max_range,
               "pose": pose.tolist(), "stage": args.stage, "episode": args.episode,
               "dataset": family, "split": args.split}
-    _write(os.path.join(args.out, "camera.json"), (json.dumps(camera, indent=2) + "\n").encode())
+    write_bytes_atomic(os.path.join(args.out, "camera.json"), (json.dumps(camera, indent=2) + "\n").encode())
     buf = _npy_bytes(depth)
-    _write(os.path.join(args.out, "depth.npy"), buf)
+    write_bytes_atomic(os.path.join(args.out, "depth.npy"), buf)
     tmp = os.path.join(args.out, ".rgb.png.tmp")
     Image.fromarray(rgb).save(tmp, format="PNG")
     os.replace(tmp, os.path.join(args.out, "rgb.png"))
@@ -118,7 +112,7 @@ def run(args) -> int:
         })
     doc = {"corner_order": "corner k has local signs x from bit 0, y from bit 1, z from bit 2 "
            "(0 -> -1, 1 -> +1)", "objects": objects, "total_energy": float(e.sum())}
-    _write(os.path.join(args.out, "objects.json"), (json.dumps(doc, indent=1) + "\n").encode())
+    write_bytes_atomic(os.path.join(args.out, "objects.json"), (json.dumps(doc, indent=1) + "\n").encode())
     print(f"wrote {args.stage} view of {family}/{args.split} episode {args.episode} to "
           f"{args.out} (energy {e.sum():.3f})")
     return 0

@@ -2,7 +2,6 @@
 
 import hashlib
 
-import jax
 import numpy as np
 import pytest
 
@@ -70,9 +69,6 @@ def test_splits_use_disjoint_seeds():
 def test_one_compiled_program_serves_every_episode(roomr_small):
     arrays, _ = roomr_small
     fn = mjx_model.batched_kinematics("roomr")
-    traces = []
-    inner = fn.__wrapped__ if hasattr(fn, "__wrapped__") else None
-    del inner
 
     def fields_of(rows):
         s = arrays["scene_index"][rows]
@@ -82,8 +78,7 @@ def test_one_compiled_program_serves_every_episode(roomr_small):
     before = fn._cache_size()
     xa = fn(fields_of(rows_a), arrays["start_qpos"][rows_a])
     xb = fn(fields_of(rows_b), arrays["start_qpos"][rows_b])
-    assert fn._cache_size() - before == 1
-    traces.append(1)
+    assert fn._cache_size() - before == 1  # one trace for both batches
     assert not np.allclose(np.asarray(xa[0]), np.asarray(xb[0]))
     # MJX kinematics agrees with MuJoCo's C kinematics of the standalone scene
     e = 55
@@ -114,4 +109,4 @@ def test_scene_fields_fill_the_template():
     assert f["obj_valid"].sum() == len(s.objects)
     assert f["open_valid"].sum() == len(s.openables)
     np.testing.assert_allclose(f["geom_size"][lay.obj_collision[0]], s.objects[0].half_extents)
-    assert jax.tree_util.tree_structure(f)  # plain dict of arrays
+    assert all(isinstance(v, np.ndarray) for v in f.values())  # plain dict of arrays
