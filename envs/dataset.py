@@ -30,8 +30,9 @@ SCENES = {"roomr": {"train": 80, "val": 20, "test": 20},
           "mrmir": {"train": 5000, "val": 500, "test": 500}}
 EPISODES_PER_SCENE = {"roomr": 50, "mrmir": 1}
 SCENE_KEYS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_rbound", "geom_texture",
-              "body_pos", "body_quat", "obj_valid", "obj_half", "obj_family", "open_valid",
-              "open_qmax", "open_piece", "area", "room_rects", "goal_qpos", "scene_seed")
+              "body_pos", "body_quat", "body_mass", "body_inertia", "obj_valid", "obj_half",
+              "obj_family", "open_valid", "open_qmax", "open_piece", "area", "room_rects",
+              "goal_qpos", "scene_seed")
 MAX_RECTS = 8
 EPISODE_KEYS = ("episode_id", "scene_index", "episode_index", "start_qpos", "agent_start",
                 "moved", "open_changed", "start_energy", "explore_budget", "nav_budget")

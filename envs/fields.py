@@ -30,6 +30,8 @@ class SceneFields:
     geom_texture: np.ndarray  # (G, 4)
     body_pos: np.ndarray  # (B, 3)
     body_quat: np.ndarray  # (B, 4)
+    body_mass: np.ndarray  # (B,)
+    body_inertia: np.ndarray  # (B, 3) principal moments
     qpos: np.ndarray  # (nq,) placed goal configuration
     obj_valid: np.ndarray  # (N,) bool
     obj_half: np.ndarray  # (N, 3) oriented bounding box half-extents
@@ -119,8 +121,25 @@ def scene_fields(scene: Scene, rng: np.random.Generator) -> SceneFields:
         obj_half[i] = inst.half_extents
         obj_family[i] = inst.family
     rbound = tp.geom_rbound(m.geom_type, size)
-    return SceneFields(size, pos, quat, rgba, rbound, tex, body_pos, body_quat, qpos, obj_valid,
+    body_mass, body_inertia = _inertia(m, lay, size)
+    return SceneFields(size, pos, quat, rgba, rbound, tex, body_pos, body_quat, body_mass,
+                       body_inertia, qpos, obj_valid,
                        obj_half, obj_family, open_valid, open_qmax, open_piece, scene.plan.area)
+
+
+def _inertia(m, lay, size):
+    """Masses and principal inertias of the movable bodies from their (box) collision geoms."""
+    mass = m.body_mass.copy()
+    inertia = m.body_inertia.copy()
+    for bodies, geoms in ((lay.obj_bodies, lay.obj_collision),
+                          (lay.openable_bodies, lay.openable_geoms)):
+        for b, g in zip(bodies, geoms):
+            h = size[g]
+            mb = 0.5 if b in lay.obj_bodies else float(np.clip(300 * np.prod(2 * h), 0.2, 20))
+            mass[b] = mb
+            inertia[b] = mb / 3.0 * np.array([h[1] ** 2 + h[2] ** 2, h[0] ** 2 + h[2] ** 2,
+                                              h[0] ** 2 + h[1] ** 2])
+    return mass, inertia
 
 
 def scene_model(family: str, f: dict) -> mujoco.MjModel:

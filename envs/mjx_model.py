@@ -17,14 +17,15 @@ from mujoco import mjx
 from envs import template as tp
 
 MODEL_FIELDS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_rbound", "body_pos",
-                "body_quat")
+                "body_quat", "body_mass", "body_inertia")
 
 
 @functools.lru_cache(maxsize=None)
 def template(family: str) -> mjx.Model:
-    """The family's template on the default device (cached)."""
+    """The family's template on the default device (cached; safe to call inside a trace)."""
     m, _ = tp.template_model(family)
-    return mjx.put_model(m)
+    with jax.ensure_compile_time_eval():
+        return mjx.put_model(m)
 
 
 def device_fields(fields: dict) -> dict:

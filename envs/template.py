@@ -88,7 +88,7 @@ class _Writer:
             pose = f'pos="0 0 {PARK_Z}" rgba="0 0 0 0"'
         else:
             n = {"box": 3, "sphere": 1, "capsule": 2}[gtype]
-            size = _fmt(np.maximum(self.f["geom_size"][g][:n], 1e-4))
+            size = _fmt(np.maximum(self.f["geom_size"][g][:n], 1e-3))
             pose = (f'pos="{_fmt(self.f["geom_pos"][g])}" quat="{_fmt(self.f["geom_quat"][g])}" '
                     f'rgba="{_fmt(self.f["geom_rgba"][g])}"')
         return (f'<geom name="{name}" type="{gtype}" size="{size}" {pose} contype="{contype}" '
@@ -119,19 +119,20 @@ def template_xml(family: str, fields: dict | None = None, keyframes: dict | None
     body += [w.geom_xml(f"box{i}", "box", 1, 2) for i in range(cap.boxes)]
     for i in range(cap.slides):
         body.append(f'{w.body_open(f"slide{i}", (-100 - 3 * i, -100, PARK_Z))}'
-                    f'<joint name="slide{i}" type="slide" axis="0 1 0" damping="50"/>'
+                    f'<joint name="slide{i}" type="slide" axis="0 1 0" damping="50" armature="0.1"/>'
                     f'{w.geom_xml(f"slide{i}", "box", 1, 2)}</body>')
     for i in range(cap.hinges):
         body.append(f'{w.body_open(f"hinge{i}", (-100 - 3 * i, -110, PARK_Z))}'
-                    f'<joint name="hinge{i}" type="hinge" axis="0 0 1" damping="50"/>'
+                    f'<joint name="hinge{i}" type="hinge" axis="0 0 1" damping="50" armature="0.1"/>'
                     f'{w.geom_xml(f"hinge{i}", "box", 1, 2)}</body>')
     col_extra = 'mass="0.5" friction="1 0.01 0.001"'
     for i in range(cap.objects):
         head = w.body_open(f"obj{i}", OBJ_PARK + np.array([3.0 * i, 0, 0]))
         col = w.geom_xml(f"obj{i}_col", "box", 2, 3, col_extra)
-        parts = "".join(w.geom_xml(f"obj{i}_{s}", ("box" if k < 2 else s), 0, 0)
+        parts = "".join(w.geom_xml(f"obj{i}_{s}", ("box" if k < 2 else s), 0, 0, 'density="0"')
                         for k, s in enumerate(ob.PART_SLOTS))
-        body.append(f'{head}<freejoint name="obj{i}"/>{col}{parts}</body>')
+        body.append(f'{head}<joint name="obj{i}" type="free" armature="0.001"/>{col}{parts}'
+                    '</body>')
     keys = ""
     if keyframes:
         keys = "<keyframe>" + "".join(f'<key name="{k}" qpos="{_fmt(q)}"/>'

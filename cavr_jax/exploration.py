@@ -1,0 +1,491 @@
+"""Closer-aligned-retrace exploration, the coverage baseline, and the unshuffle retrace.
+
+Pure step functions for one room, ``step(state, obs, ...) -> (state, action_id)``; ``jax.vmap``
+them over rooms (and over ``ExploreParams`` for an ``epsilon_d`` sweep) and ``lax.scan`` them
+over a fixed number of steps. A room that emitted ``DONE`` idles under a mask.
+
+Targets live on lattice *blocks* (``stride x stride`` map cells around each lattice cell):
+- block distance = min of ``m_o`` over its cells (sparse low-resolution frames leave holes in
+  a map cell grid, not in 0.25 m blocks);
+- a block is a target when it was seen but only from farther than ``epsilon_d``, or when it
+  was never seen and touches (4-neighbour) a block with seen floor (a frontier block; unseen
+  blocks elsewhere, e.g. inside walls or outside the room, are not targets). Unseen frontier
+  blocks carry ``unseen_value`` (100 m), so they rank above every seen block: the paper's
+  "highest m_o first" with never-seen = infinity;
+- a target block that stays above ``epsilon_d`` through ``max_attempts`` waypoint frames
+  (arrival and look-around, at the walking pitch) with it inside the view wedge is dropped
+  (occluded or out of sight): this bounds the number of waypoints, so exploration ends.
+
+Waypoint scoring (closer-aligned): every lattice pose whose own block has seen floor, that is
+free, reachable and not the current pose gets ``score = max`` value of target blocks in its
+view wedge (distance in ``[min_view_dist, min(epsilon_d, max_view_radius)]`` and within
+``view_half_angle_deg`` of the heading); ``level = floor(score / score_bin) + 1``; the waypoint
+is the highest level, ties broken by the shortest path. The goal is kept until reached, no
+longer useful (level 0 or unreachable) or ``goal_patience`` steps old. At a waypoint the agent
+runs the ``look_around`` schedule (default three left turns, a full sweep); an episode starts
+with one sweep at the start pitch; otherwise the agent walks at ``walk_pitch_deg`` (-30 deg: at
+1.5 m camera height and 90 deg FOV the floor is visible from 0.4 m, at pitch 0 only beyond 1.5
+m, so no floor cell could get below ``epsilon_d = 1.5 m`` at pitch 0). Stop: ``DONE`` when no
+candidate pose remains (no reachable pose sees a target within ``epsilon_d``) or after
+``budget`` actions. Unknown cells are planned through optimistically; a failed ``MOVE_AHEAD``
+marks the lattice cell ahead blocked for good.
+
+Coverage (TIDEE-style): a random reachable lattice cell whose block was never seen; kept until
+reached, seen, unreachable or stale; ``DONE`` when none remains (``coverage_wander`` instead
+walks to random known-floor cells until the budget ends).
+
+Retrace (unshuffle): walk the recorded walkthrough poses in order; a frame is aligned with
+recorded frame ``k`` when lattice position, heading and pitch step equal (the simulator puts
+the agent exactly on the lattice). A pose that is unreachable on the current map, or not
+reached within ``retrace_patience`` steps, is skipped for the next reachable, different one.
+``align[u]`` is the walkthrough frame index aligned with unshuffle frame ``u``, or -1.
+
+Memory per room (``state_memory_bytes``): ``6 n_x n_y + 2 L_x L_y + 20 T_w + 4 (T_u + 1) + 62``
+bytes (maps; blocked + attempts; recorded poses; alignment; scalars). A step also holds the
+wedge gather, ``L_x L_y 4 K`` floats with ``K`` the wedge size (``wedge_size``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from cavr_jax import actions as A
+from cavr_jax.geometry import Intrinsics
+from cavr_jax.mapping import MapConfig, MapState, init_map, update_map
+from cavr_jax.planning import (
+    UNREACHABLE,
+    LatticeConfig,
+    distance_to_goals,
+    lattice_free_from_obstacles,
+    lattice_shape,
+    mark_blocked,
+    next_action,
+    world_to_lattice,
+    yaw_to_heading,
+)
+
+LOOK_RAD = math.radians(A.LOOK_STEP_DEG)
+_LEVEL_SCALE = 1e4  # level * scale - path length: path lengths stay far below the scale
+
+
+@dataclasses.dataclass(frozen=True)
+class ExploreConfig:
+    """Static configuration (hashable). Distances in metres.
+
+    Attributes:
+      map, lattice, intr: map grid, planning lattice, camera intrinsics.
+      budget: walkthrough actions before ``DONE``; frames recorded: ``budget + 1``.
+      retrace_budget: unshuffle actions before ``DONE`` (T_u).
+      num_iters: planner relaxation rounds (bounds the straight runs of a path).
+      look_around: action ids run at every waypoint (and once at the start).
+      walk_pitch_deg: pitch kept while walking (a multiple of 30).
+      max_view_radius, min_view_dist, view_half_angle_deg: the static view wedge.
+      score_bin: metres per score level; unseen_value: value of an unseen frontier block.
+      max_attempts: waypoint frames a target block may survive in view before it is dropped.
+      goal_patience, retrace_patience: steps before a goal / retrace pose is given up.
+      sweep_spacing: a waypoint gets the look-around only this far from the last one.
+      coverage_wander: coverage walks to random known-floor cells once nothing is unseen.
+    """
+
+    map: MapConfig = MapConfig()
+    lattice: LatticeConfig = LatticeConfig()
+    intr: Intrinsics = Intrinsics()
+    budget: int = 300
+    retrace_budget: int = 300
+    num_iters: int = 12
+    look_around: tuple[int, ...] = (A.ROTATE_LEFT, A.ROTATE_LEFT, A.ROTATE_LEFT)
+    walk_pitch_deg: float = -30.0
+    max_view_radius: float = 3.0
+    min_view_dist: float = 0.5
+    view_half_angle_deg: float = 40.0
+    score_bin: float = 0.5
+    unseen_value: float = 100.0
+    max_attempts: int = 2
+    goal_patience: int = 60
+    sweep_spacing: float = 1.0
+    retrace_patience: int = 12
+    coverage_wander: bool = False
+
+    @property
+    def lat_shape(self) -> tuple[int, int]:
+        return lattice_shape(tuple(self.map.shape), self.lattice)
+
+    @property
+    def walk_capacity(self) -> int:
+        """T_w: recorded walkthrough frames."""
+        return self.budget + 1
+
+    @property
+    def walk_pitch_idx(self) -> int:
+        return round(self.walk_pitch_deg / A.LOOK_STEP_DEG)
+
+
+class ExploreParams(NamedTuple):
+    """Traced parameters; ``epsilon_d``: () float32 (vmap a (E,) array for a sweep)."""
+
+    epsilon_d: Array
+
+
+def default_params(epsilon_d: float = 1.5) -> ExploreParams:
+    return ExploreParams(jnp.float32(epsilon_d))
+
+
+class AgentState(NamedTuple):
+    """Per-room exploration state (fixed shapes; L = lattice, T_w, T_u from the config).
+
+    Attributes:
+      map: ``MapState``; blocked: (Lx, Ly) bool cells where a move failed;
+      attempts: (Lx, Ly) int8 waypoint frames each target block survived in view;
+      step: frames seen; last_action: last emitted id (-1 none); done: ``DONE`` emitted;
+      goal: (3,) int32 ``(a, b, heading)`` (heading -1: any); has_goal; goal_steps;
+      look_idx: position in ``look_around`` (``len + 1``: not at a waypoint);
+      last_sweep: (2,) int32 lattice position of the last look-around;
+      traj: (T_w, 5) float32 walkthrough poses, frame ``t`` at row ``t``; traj_len;
+      key: (2,) uint32 PRNG key (coverage); ptr: next walkthrough frame to retrace;
+      ptr_steps: steps spent on it; u: unshuffle frames seen; align: (T_u + 1,) int32.
+    """
+
+    map: MapState
+    blocked: Array
+    attempts: Array
+    step: Array
+    last_action: Array
+    done: Array
+    goal: Array
+    has_goal: Array
+    goal_steps: Array
+    look_idx: Array
+    last_sweep: Array
+    traj: Array
+    traj_len: Array
+    key: Array
+    ptr: Array
+    ptr_steps: Array
+    u: Array
+    align: Array
+
+
+def init_agent_state(cfg: ExploreConfig, key: Array) -> AgentState:
+    """Fresh walkthrough state; ``key`` a legacy (2,) uint32 key (``jax.random.PRNGKey``)."""
+    lat = cfg.lat_shape
+    i32 = lambda v: jnp.int32(v)  # noqa: E731
+    return AgentState(
+        map=init_map(cfg.map),
+        blocked=jnp.zeros(lat, jnp.bool_),
+        attempts=jnp.zeros(lat, jnp.int8),
+        step=i32(0),
+        last_action=i32(-1),
+        done=jnp.bool_(False),
+        goal=jnp.zeros(3, jnp.int32),
+        has_goal=jnp.bool_(False),
+        goal_steps=i32(0),
+        look_idx=i32(0),
+        last_sweep=jnp.full(2, -10_000, jnp.int32),
+        traj=jnp.zeros((cfg.walk_capacity, 5), jnp.float32),
+        traj_len=i32(0),
+        key=jnp.asarray(key, jnp.uint32).reshape(2),
+        ptr=i32(0),
+        ptr_steps=i32(0),
+        u=i32(0),
+        align=jnp.full(cfg.retrace_budget + 1, -1, jnp.int32),
+    )
+
+
+def state_memory_bytes(cfg: ExploreConfig) -> int:
+    """Bytes of one room's ``AgentState`` (the formula of the module docstring)."""
+    n_x, n_y = cfg.map.shape
+    l_x, l_y = cfg.lat_shape
+    return 6 * n_x * n_y + 2 * l_x * l_y + 20 * cfg.walk_capacity + 4 * (cfg.retrace_budget + 1) + 62
+
+
+def _wedge(cfg: ExploreConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Static view wedge: offsets (4, K, 2) per heading and their distances (K,) in metres."""
+    step = cfg.lattice.stride * cfg.map.cell_size
+    r = int(cfg.max_view_radius / step + 1e-6)
+    da, db = (g.ravel() for g in np.meshgrid(np.arange(1, r + 1), np.arange(-r, r + 1), indexing="ij"))
+    dist = np.hypot(da, db) * step
+    tan = math.tan(math.radians(cfg.view_half_angle_deg))
+    keep = (np.abs(db) <= da * tan + 1e-6) & (dist >= cfg.min_view_dist - 1e-6)
+    keep &= dist <= cfg.max_view_radius + 1e-6
+    da, db, dist = da[keep], db[keep], dist[keep]
+    offs = np.stack([np.stack(o, -1) for o in ((da, db), (-db, da), (-da, -db), (db, -da))])
+    return offs.astype(np.int32), dist.astype(np.float32)
+
+
+def wedge_size(cfg: ExploreConfig) -> int:
+    """K, the number of lattice blocks in the view wedge."""
+    return int(_wedge(cfg)[1].shape[0])
+
+
+def _pool(x: Array, cfg: ExploreConfig, fn, fill) -> Array:
+    """Reduce map cells to lattice blocks: (n_x, n_y) -> (Lx, Ly)."""
+    s, off = cfg.lattice.stride, cfg.lattice.offset
+    lat = cfg.lat_shape
+    pads, sl = [], []
+    for n, lk in zip(x.shape, lat):
+        start = off - s // 2
+        lo, hi = max(0, -start), max(0, start + lk * s - n)
+        pads.append((lo, hi))
+        sl.append(slice(start + lo, start + lo + lk * s))
+    xp = jnp.pad(x, pads, constant_values=fill)[tuple(sl)]
+    return fn(xp.reshape(lat[0], s, lat[1], s), axis=(1, 3))
+
+
+def block_stats(m: MapState, cfg: ExploreConfig) -> tuple[Array, Array, Array]:
+    """Per lattice block (Lx, Ly): min ``m_o`` (inf = unseen), seen floor, seen obstacle."""
+    return (
+        _pool(m.observation_distance, cfg, jnp.min, jnp.inf),
+        _pool(m.explored_free, cfg, jnp.any, False),
+        _pool(m.obstacle, cfg, jnp.any, False),
+    )
+
+
+def _targets(m, attempts, eps, cfg):
+    """Target values (Lx, Ly) (0 = none), block m_o, block floor."""
+    blk_mo, floor, obst = block_stats(m, cfg)
+    seen = jnp.isfinite(blk_mo)
+    fp = jnp.pad(floor & ~obst, 1)  # open floor: a block holding a wall face is no frontier
+    near = fp[2:, 1:-1] | fp[:-2, 1:-1] | fp[1:-1, 2:] | fp[1:-1, :-2]
+    tgt = ((seen & (blk_mo > eps)) | (~seen & near)) & (attempts < cfg.max_attempts)
+    value = jnp.where(tgt, jnp.where(seen, blk_mo, cfg.unseen_value), 0.0)
+    return value.astype(jnp.float32), blk_mo, floor
+
+
+def _wedge_scores(value: Array, eps: Array, cfg: ExploreConfig) -> Array:
+    """(Lx, Ly, 4): max target value in the view wedge of every pose."""
+    offs, dist = _wedge(cfg)
+    r = int(np.abs(offs).max())
+    lx, ly = value.shape
+    vp = jnp.pad(value, r)
+    a = jnp.arange(lx)[:, None, None, None] + r + offs[None, None, :, :, 0]
+    b = jnp.arange(ly)[None, :, None, None] + r + offs[None, None, :, :, 1]
+    g = jnp.where(jnp.asarray(dist) <= eps, vp[a, b], 0.0)
+    return g.max(axis=-1)
+
+
+def _count_attempts(attempts, value, pos, heading, eps, cfg):
+    """+1 for every target block in the wedge of the current pose (saturating)."""
+    offs, dist = _wedge(cfg)
+    lx, ly = value.shape
+    cells = pos + jnp.asarray(offs)[heading]  # (K, 2)
+    inside = (cells >= 0).all(-1) & (cells[:, 0] < lx) & (cells[:, 1] < ly)
+    safe = jnp.clip(cells, 0, jnp.asarray([lx - 1, ly - 1]))
+    hit = inside & (jnp.asarray(dist) <= eps) & (value[safe[:, 0], safe[:, 1]] > 0)
+    i, j = jnp.where(hit, cells[:, 0], lx), jnp.where(hit, cells[:, 1], ly)
+    out = attempts.at[i, j].add(jnp.int8(1), mode="drop")
+    return jnp.minimum(out, jnp.int8(cfg.max_attempts))
+
+
+def _perceive(state: AgentState, obs: dict, cfg: ExploreConfig):
+    """Fold the frame in; mark a failed move; decode the pose; free lattice."""
+    pose = obs["pose"].astype(jnp.float32)
+    lx, ly = cfg.lat_shape
+    pos = jnp.clip(world_to_lattice(pose[:2], cfg.map, cfg.lattice), 0, jnp.asarray([lx - 1, ly - 1]))
+    heading = yaw_to_heading(pose[3])
+    pitch = jnp.round(pose[4] / LOOK_RAD).astype(jnp.int32)
+    m = update_map(state.map, obs["depth"], pose, cfg.intr, cfg.map)
+    failed = (state.last_action == A.MOVE_AHEAD) & ~jnp.asarray(obs["action_success"], bool)
+    blocked = jnp.where(failed, ~mark_blocked(~state.blocked, pos, heading), state.blocked)
+    free = lattice_free_from_obstacles(m.obstacle, cfg.lattice) & ~blocked
+    return state._replace(map=m, blocked=blocked), free, pos, heading, pitch
+
+
+def _reach_from(free, pos, heading, cfg):
+    """(Lx, Ly, 4) path length from the current pose (reversed graph: headings + 2)."""
+    free2 = free.at[pos[0], pos[1]].set(True)
+    goal = jnp.zeros(free.shape + (4,), jnp.bool_).at[pos[0], pos[1], (heading + 2) % 4].set(True)
+    return jnp.roll(distance_to_goals(free2, goal, cfg.num_iters), 2, axis=-1)
+
+
+def _nav_action(free, goal_mask, pos, heading, cfg):
+    """CONVENTIONS id of the next planned move (ROTATE_LEFT if the planner has none)."""
+    d_to = distance_to_goals(free, goal_mask, cfg.num_iters)
+    nav = jnp.asarray(A.PLANNER_TO_ACTION, jnp.int32)[next_action(d_to, free, pos, heading)]
+    return jnp.where(nav < 0, A.ROTATE_LEFT, nav)
+
+
+def _pitch_action(pitch, target):
+    return jnp.where(pitch > target, A.LOOK_DOWN, A.LOOK_UP).astype(jnp.int32)
+
+
+def _idle(old: AgentState, new: AgentState, action: Array):
+    """Rooms that had emitted DONE keep their state and keep emitting DONE."""
+    keep = old.done
+    state = jax.tree.map(lambda o, n: jnp.where(keep, o, n), old, new)
+    return state, jnp.where(keep, A.DONE, action).astype(jnp.int32)
+
+
+def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool):
+    n_look = len(cfg.look_around)
+    lx, ly = cfg.lat_shape
+    eps = jnp.asarray(eps, jnp.float32)
+    st, free, pos, heading, pitch = _perceive(state, obs, cfg)
+    traj = st.traj.at[st.step].set(obs["pose"].astype(jnp.float32), mode="drop")
+    g = st.goal
+    at_goal = st.has_goal & (pos == g[:2]).all() & ((g[2] < 0) | (g[2] == heading))
+    gap = (pos - st.last_sweep).astype(jnp.float32)
+    spacing = cfg.sweep_spacing / (cfg.lattice.stride * cfg.map.cell_size)
+    sweep = (at_goal & (jnp.sum(gap * gap) >= spacing**2 - 1e-6)) | (st.step == 0)
+    look_idx = jnp.where(sweep, 0, jnp.where(at_goal, n_look, st.look_idx))
+    looking = look_idx < n_look
+    value, blk_mo, floor = _targets(st.map, st.attempts, eps, cfg)
+    attempts = st.attempts
+    d_from = _reach_from(free, pos, heading, cfg)
+    reach = (d_from < UNREACHABLE) & (d_from > 0)
+    key = st.key
+    if coverage:
+        here = jnp.zeros((lx, ly), jnp.bool_).at[pos[0], pos[1]].set(True)
+        reach_cell = (d_from < UNREACHABLE).any(-1) & free & ~here
+        cand = reach_cell & ~jnp.isfinite(blk_mo)
+        if cfg.coverage_wander:
+            cand = jnp.where(cand.any(), cand, reach_cell & floor)
+        key, sub = jax.random.split(key)
+        util = jnp.where(cand, jax.random.uniform(sub, (lx, ly)), -1.0)
+        flat = jnp.argmax(util.ravel())
+        best = jnp.stack([flat // ly, flat % ly, -1]).astype(jnp.int32)
+        useful = cand[g[0], g[1]]
+    else:
+        at_wp = (look_idx <= n_look) & (pitch == cfg.walk_pitch_idx)
+        attempts = jnp.where(at_wp, _count_attempts(attempts, value, pos, heading, eps, cfg), attempts)
+        value = jnp.where(attempts < cfg.max_attempts, value, 0.0)
+        score = _wedge_scores(value, eps, cfg)
+        level = jnp.where(score > 0, jnp.floor(score / cfg.score_bin) + 1.0, 0.0)
+        cand = floor[..., None] & free[..., None] & reach & (level > 0)
+        util = jnp.where(cand, level * _LEVEL_SCALE - d_from, -jnp.inf)
+        flat = jnp.argmax(util.ravel())
+        best = jnp.stack([flat // (4 * ly), (flat // 4) % ly, flat % 4]).astype(jnp.int32)
+        useful = cand[g[0], g[1], jnp.maximum(g[2], 0)]
+    goal_ok = st.has_goal & ~at_goal & useful & (st.goal_steps < cfg.goal_patience)
+    pick = ~goal_ok & ~looking
+    goal = jnp.where(pick, best, g)
+    has_goal = jnp.where(pick, cand.any(), goal_ok)
+    heads = jnp.arange(4)
+    goal_mask = jnp.zeros((lx, ly), jnp.bool_).at[goal[0], goal[1]].set(True)[..., None]
+    goal_mask = goal_mask & ((goal[2] < 0) | (heads == goal[2]))
+    nav = _nav_action(free, goal_mask, pos, heading, cfg)
+    look_act = jnp.asarray(cfg.look_around + (A.DONE,), jnp.int32)[jnp.minimum(look_idx, n_look)]
+    fix = pitch != cfg.walk_pitch_idx
+    action = jnp.where(has_goal, nav, A.DONE)
+    action = jnp.where(looking, look_act, jnp.where(fix, _pitch_action(pitch, cfg.walk_pitch_idx), action))
+    action = jnp.where(st.step >= cfg.budget, A.DONE, action).astype(jnp.int32)
+    new = st._replace(
+        attempts=attempts,
+        step=st.step + 1,
+        last_action=action,
+        done=action == A.DONE,
+        goal=goal,
+        has_goal=has_goal,
+        goal_steps=jnp.where(pick, 0, st.goal_steps + 1),
+        look_idx=jnp.minimum(look_idx + 1, n_look + 1),
+        last_sweep=jnp.where(sweep, pos, st.last_sweep),
+        traj=traj,
+        traj_len=jnp.minimum(st.step + 1, cfg.walk_capacity),
+        key=key,
+    )
+    return _idle(state, new, action)
+
+
+def explore_step(
+    state: AgentState, obs: dict, params: ExploreParams, cfg: ExploreConfig
+) -> tuple[AgentState, Array]:
+    """One closer-aligned walkthrough step.
+
+    Args:
+      state: ``AgentState``; obs: CONVENTIONS observation (rgb, depth (H, W), pose (5,),
+        action_success, holding); params: traced ``ExploreParams``; cfg: static config.
+
+    Returns:
+      ``(state, action_id)``, action_id () int32 (``DONE`` once finished, and after).
+    """
+    return _walk_step(state, obs, params.epsilon_d, cfg, coverage=False)
+
+
+def coverage_step(
+    state: AgentState, obs: dict, params: ExploreParams, cfg: ExploreConfig
+) -> tuple[AgentState, Array]:
+    """One coverage-baseline walkthrough step (random unseen reachable targets; seeded key).
+
+    Same arguments and result as ``explore_step``; ``params`` is unused (kept for one API).
+    """
+    return _walk_step(state, obs, params.epsilon_d, cfg, coverage=True)
+
+
+def pending_targets(state: AgentState, params: ExploreParams, cfg: ExploreConfig) -> Array:
+    """int32 number of candidate waypoint poses left (0 means nothing above epsilon_d)."""
+    eps = jnp.asarray(params.epsilon_d, jnp.float32)
+    free = lattice_free_from_obstacles(state.map.obstacle, cfg.lattice) & ~state.blocked
+    pose = state.traj[jnp.clip(state.traj_len - 1, 0)]
+    lx, ly = cfg.lat_shape
+    pos = jnp.clip(world_to_lattice(pose[:2], cfg.map, cfg.lattice), 0, jnp.asarray([lx - 1, ly - 1]))
+    d_from = _reach_from(free, pos, yaw_to_heading(pose[3]), cfg)
+    value, _, floor = _targets(state.map, state.attempts, eps, cfg)
+    level = _wedge_scores(value, eps, cfg)
+    cand = floor[..., None] & free[..., None] & (d_from < UNREACHABLE) & (level > 0)
+    return jnp.sum(cand, dtype=jnp.int32)
+
+
+def start_retrace(state: AgentState, cfg: ExploreConfig, keep_map: bool = True) -> AgentState:
+    """Unshuffle-phase state: keeps the recorded walkthrough (and the map unless told not to),
+    clears the blocked cells, counters and alignment."""
+    fresh = init_agent_state(cfg, state.key)
+    return fresh._replace(
+        map=state.map if keep_map else fresh.map, traj=state.traj, traj_len=state.traj_len
+    )
+
+
+def retrace_step(state: AgentState, obs: dict, cfg: ExploreConfig) -> tuple[AgentState, Array]:
+    """One unshuffle retrace step (state from ``start_retrace``).
+
+    Args:
+      state: ``AgentState``; obs: CONVENTIONS observation; cfg: static config.
+
+    Returns:
+      ``(state, action_id)``; ``state.align[u]`` holds the walkthrough frame aligned with
+      unshuffle frame ``u`` (or -1); ``DONE`` after the last pose or ``retrace_budget``.
+    """
+    st, free, pos, heading, pitch = _perceive(state, obs, cfg)
+    lx, ly = cfg.lat_shape
+    n = st.traj_len
+    rp = jnp.clip(world_to_lattice(st.traj[:, :2], cfg.map, cfg.lattice), 0, jnp.asarray([lx - 1, ly - 1]))
+    rh = yaw_to_heading(st.traj[:, 3])
+    rpi = jnp.round(st.traj[:, 4] / LOOK_RAD).astype(jnp.int32)
+    d_from = _reach_from(free, pos, heading, cfg)
+    reach = d_from[rp[:, 0], rp[:, 1], rh] < UNREACHABLE
+    idx = jnp.arange(st.traj.shape[0])
+
+    def next_after(k, need_reach):
+        kk = jnp.clip(k, 0, idx.shape[0] - 1)
+        same = (rp == rp[kk]).all(-1) & (rh == rh[kk]) & (rpi == rpi[kk])
+        m = (idx < n) & (idx > k) & ~same & (reach | (not need_reach))
+        return jnp.where(m.any(), jnp.argmax(m), n).astype(jnp.int32)
+
+    def skip(k, stale):
+        bad = (k < n) & (~reach[jnp.clip(k, 0, idx.shape[0] - 1)] | stale)
+        return jnp.where(bad, next_after(k, True), k)
+
+    k = skip(st.ptr, st.ptr_steps >= cfg.retrace_patience)
+    kk = jnp.clip(k, 0, idx.shape[0] - 1)
+    match = (k < n) & (pos == rp[kk]).all() & (heading == rh[kk]) & (pitch == rpi[kk])
+    align = st.align.at[st.u].set(jnp.where(match, k, -1), mode="drop")
+    k = skip(jnp.where(match, next_after(k, False), k), False)
+    kk = jnp.clip(k, 0, idx.shape[0] - 1)
+    goal_mask = jnp.zeros((lx, ly, 4), jnp.bool_).at[rp[kk, 0], rp[kk, 1], rh[kk]].set(True)
+    nav = _nav_action(free, goal_mask, pos, heading, cfg)
+    action = jnp.where(pitch != rpi[kk], _pitch_action(pitch, rpi[kk]), nav)
+    action = jnp.where((k >= n) | (st.u >= cfg.retrace_budget), A.DONE, action).astype(jnp.int32)
+    new = st._replace(
+        last_action=action,
+        done=action == A.DONE,
+        ptr=k,
+        ptr_steps=jnp.where(k != st.ptr, 0, st.ptr_steps + 1),
+        u=st.u + 1,
+        align=align,
+    )
+    return _idle(state, new, action)

@@ -1,0 +1,292 @@
+"""The rearrangement environment: a functional single-room API, vmapped outside.
+
+`reset(task, stage) -> State` and `step(state, action, point) -> State`; `State.obs` is the
+observation of docs/CONVENTIONS.md (rgb, depth, pose, action_success, holding). Everything is
+fixed-shape: a room that is done idles (every action a no-op), out-of-range actions are a
+no-op that reports failure, and no branch depends on a traced value.
+
+Physics: interactions are kinematic inside the step (a dropped object is placed resting on
+the surface found by a downward ray, keeping its yaw); the episode program settles the room
+with batched `mjx.step` (`envs.physics.settle`) once at the end of the unshuffle stage,
+before the metrics. Putting physics inside every step would make every room of a batch pay
+for it on every step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs import actions as A
+from envs import mjx_model, observe
+from envs import template as tp
+from envs import truth
+from envs.camera import CameraConfig, camera_rotation
+from envs.render import raycast
+
+WALKTHROUGH, UNSHUFFLE = 0, 1
+STEP = 0.25  # m per move
+AGENT_RADIUS = 0.2
+CAMERA_HEIGHT = 1.5
+REACH = 1.5  # m, horizontal distance from the agent's axis to an object / goal
+POINT_RADIUS = 0.3  # m, point to object box
+SNAP_RADIUS = 0.5  # m, drop point to goal centre for RoomR's snap
+PITCH_MIN, PITCH_MAX = -2, 1  # in 30 degree steps: -60 .. +30 degrees
+BAND = (0.03, 1.8)  # heights at which geometry blocks the agent's disc
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    family: str = "roomr"
+    camera: CameraConfig = CameraConfig(resolution=64)
+
+
+@struct.dataclass
+class Task:
+    """One episode on the device (see `envs.env.tasks_from_dataset`)."""
+
+    fields: dict  # model fields, render fields, obj_valid, obj_half, open_valid, open_qmax, ...
+    goal_qpos: jax.Array
+    start_qpos: jax.Array
+    agent_start: jax.Array  # (3,) int32 lattice i, j, heading
+
+
+@struct.dataclass
+class State:
+    task: Task
+    qpos: jax.Array  # (nq,)
+    xy: jax.Array  # (2,) agent position
+    heading: jax.Array  # () int32, 0..3 (multiples of 90 deg)
+    pitch: jax.Array  # () int32, -2..1 (multiples of 30 deg)
+    stage: jax.Array  # () int32
+    held: jax.Array  # () int32, object slot or -1
+    held_quat: jax.Array  # (4,) orientation of the held object when picked up
+    placed: jax.Array  # (N,) bool, objects put down without the snap (settled at the end)
+    steps: jax.Array  # () int32
+    done: jax.Array  # () bool
+    obs: dict
+
+
+@functools.lru_cache(maxsize=None)
+def _static(family: str):
+    m, lay = tp.template_model(family)
+    geom_obj = np.full(m.ngeom, -1)
+    for i, parts in enumerate(lay.obj_parts):
+        geom_obj[parts] = i
+    geom_open = np.full(m.ngeom, -1)
+    geom_open[lay.openable_geoms] = np.arange(lay.num_openables)
+    blockers = np.concatenate([lay.walls, lay.boxes, lay.openable_geoms, lay.obj_collision])
+    park = tp.OBJ_PARK + np.arange(lay.cap.objects)[:, None] * np.array([3.0, 0, 0])
+    return {"lay": lay, "geom_obj": geom_obj, "geom_open": geom_open, "blockers": blockers,
+            "mx": mjx_model.template(family), "park": park.astype(np.float32)}
+
+
+def pose_of(xy, heading, pitch) -> jax.Array:
+    """(x, y, z, yaw, pitch) of the camera."""
+    return jnp.array([xy[0], xy[1], CAMERA_HEIGHT, heading * (jnp.pi / 2),
+                      pitch * (jnp.pi / 6)], jnp.float32)
+
+
+def _kinematics(cfg: EnvConfig, fields, qpos):
+    st = _static(cfg.family)
+    xpos, xmat, _ = mjx_model.kinematics(st["mx"], fields, qpos)
+    return xpos, xmat
+
+
+def _observe(cfg: EnvConfig, state: State, success) -> dict:
+    f = state.task.fields
+    xpos, xmat = _kinematics(cfg, f, state.qpos)
+    frame = observe.render(xpos, xmat, observe.room_table(cfg.family, f),
+                           pose_of(state.xy, state.heading, state.pitch), cfg.camera)
+    return {"rgb": frame["rgb"], "depth": frame["depth"],
+            "pose": pose_of(state.xy, state.heading, state.pitch),
+            "action_success": jnp.asarray(success, bool), "holding": state.held >= 0,
+            "_geom_id": frame["geom_id"]}
+
+
+def agent_view(obs: dict) -> dict:
+    """The observation without the simulator-only entries (what the agent may see)."""
+    return {k: v for k, v in obs.items() if not k.startswith("_")}
+
+
+def reset(cfg: EnvConfig, task: Task, stage) -> State:
+    """The start of a stage: walkthrough = goal configuration, unshuffle = shuffled one."""
+    lay = _static(cfg.family)["lay"]
+    stage = jnp.asarray(stage, jnp.int32)
+    qpos = jnp.where(stage == WALKTHROUGH, task.goal_qpos, task.start_qpos)
+    s = State(task=task, qpos=qpos, xy=task.agent_start[:2].astype(jnp.float32) * 0.25,
+              heading=task.agent_start[2].astype(jnp.int32), pitch=jnp.int32(0), stage=stage,
+              held=jnp.int32(-1), held_quat=jnp.array([1.0, 0, 0, 0], jnp.float32),
+              placed=jnp.zeros(lay.cap.objects, bool), steps=jnp.int32(0),
+              done=jnp.bool_(False), obs={})
+    return s.replace(obs=_observe(cfg, s, True))
+
+
+def _blocked(cfg: EnvConfig, state: State, xy) -> jax.Array:
+    """Whether the agent's disc at `xy` overlaps blocking geometry in its height band."""
+    st = _static(cfg.family)
+    f = state.task.fields
+    xpos, xmat = _kinematics(cfg, f, state.qpos)
+    g = jnp.asarray(st["blockers"])
+    size = f["geom_size"][g]
+    half = jnp.einsum("gij,gj->gi", jnp.abs(xmat[g]), size)
+    lo, hi = xpos[g] - half, xpos[g] + half
+    live = f["geom_rgba"][g, 3] > 0
+    lay = st["lay"]
+    n_static = len(lay.walls) + len(lay.boxes) + lay.num_openables
+    obj_live = f["obj_valid"] & (jnp.arange(lay.cap.objects) != state.held)
+    live = live.at[n_static:].set(obj_live)
+    band = (hi[:, 2] > BAND[0]) & (lo[:, 2] < BAND[1])
+    d = jnp.maximum(jnp.maximum(lo[:, :2] - xy, 0.0), xy - hi[:, :2])
+    return jnp.any(live & band & (jnp.sum(d * d, -1) < AGENT_RADIUS ** 2))
+
+
+def _point_box_distance(p, centre, rot, half):
+    local = jnp.einsum("...ji,...j->...i", rot, p - centre)
+    return jnp.linalg.norm(jnp.maximum(jnp.abs(local) - half, 0.0), axis=-1)
+
+
+def _visible_slots(geom_id, geom_map, n):
+    """(n,) bool: slot k owns some pixel of the frame."""
+    slot = jnp.asarray(geom_map)[jnp.maximum(geom_id.reshape(-1), 0)]
+    slot = jnp.where(geom_id.reshape(-1) >= 0, slot, -1)
+    return jnp.zeros(n + 1, bool).at[jnp.where(slot >= 0, slot, n)].set(True)[:n]
+
+
+def step(cfg: EnvConfig, state: State, action, point) -> State:
+    """Applies one action (int id, (3,) world point) to one room."""
+    st = _static(cfg.family)
+    lay = st["lay"]
+    f = state.task.fields
+    action = jnp.asarray(action, jnp.int32)
+    point = jnp.asarray(point, jnp.float32)
+    active = ~state.done
+    interact = active & (state.stage == UNSHUFFLE)
+    yaw = state.heading * (jnp.pi / 2)
+
+    # Navigation.
+    ahead = state.xy + STEP * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+    ahead = jnp.round(ahead / STEP) * STEP
+    move_ok = active & (action == A.MOVE_AHEAD) & ~_blocked(cfg, state, ahead)
+    xy = jnp.where(move_ok, ahead, state.xy)
+    turn = jnp.where(action == A.ROTATE_LEFT, 1, jnp.where(action == A.ROTATE_RIGHT, -1, 0))
+    heading = jnp.where(active, (state.heading + turn) % 4, state.heading)
+    look = jnp.where(action == A.LOOK_UP, 1, jnp.where(action == A.LOOK_DOWN, -1, 0))
+    new_pitch = state.pitch + look
+    look_ok = active & (look != 0) & (new_pitch >= PITCH_MIN) & (new_pitch <= PITCH_MAX)
+    pitch = jnp.where(look_ok, new_pitch, state.pitch)
+
+    # Object boxes and what is visible in the current frame.
+    cam = jnp.array([state.xy[0], state.xy[1], CAMERA_HEIGHT])
+    pos, quat = truth.object_poses(lay, state.qpos)
+    rot = truth.quat_to_mat(quat)
+    half = f["obj_half"]
+    gid = state.obs["_geom_id"]
+    vis_obj = _visible_slots(gid, st["geom_obj"], lay.cap.objects)
+    vis_open = _visible_slots(gid, st["geom_open"], lay.num_openables)
+
+    # PICKUP: nearest visible object within reach of the agent and near the point.
+    d_pt = _point_box_distance(point, pos, rot, half)
+    cand = (f["obj_valid"] & vis_obj & (d_pt <= POINT_RADIUS)
+            & (jnp.linalg.norm(pos[:, :2] - state.xy, axis=-1) <= REACH + jnp.max(half, -1)))
+    pick = jnp.argmin(jnp.where(cand, d_pt, jnp.inf))
+    pick_ok = interact & (action == A.PICKUP) & (state.held < 0) & jnp.any(cand)
+    adr = jnp.asarray(lay.obj_qpos)
+    qpos = state.qpos
+    park_q = jnp.concatenate([jnp.asarray(st["park"])[pick], quat[pick]])
+    qpos = jnp.where(pick_ok, qpos.at[adr[pick] + jnp.arange(7)].set(park_q), qpos)
+    held = jnp.where(pick_ok, pick, state.held)
+    held_quat = jnp.where(pick_ok, quat[pick], state.held_quat)
+
+    # DROP: snap to the goal pose, or rest on the surface below the point.
+    h = jnp.maximum(state.held, 0)
+    goal_pos, goal_quat = truth.object_poses(lay, state.task.goal_qpos)
+    gp = goal_pos[h]
+    xpos, xmat = _kinematics(cfg, f, state.qpos)
+    table = observe.room_table(cfg.family, f)
+    to_goal = gp - cam
+    dist_goal = jnp.linalg.norm(to_goal)
+    t_goal, _ = raycast(xpos, xmat, table, cam, (to_goal / jnp.maximum(dist_goal, 1e-6))[None])
+    goal_visible = t_goal[0] >= dist_goal - jnp.max(half[h]) - 0.05
+    snap = ((jnp.linalg.norm(point - gp) <= SNAP_RADIUS) & goal_visible
+            & (jnp.linalg.norm(gp[:2] - cam[:2]) <= REACH))
+    t_down, _ = raycast(xpos, xmat, table, point + jnp.array([0.0, 0.0, 0.05]),
+                        jnp.array([[0.0, 0.0, -1.0]]))
+    surface_z = point[2] + 0.05 - t_down[0]
+    rest = jnp.concatenate([jnp.array([point[0], point[1], surface_z + half[h, 2] + 0.002]),
+                            state.held_quat])
+    place_ok = (jnp.isfinite(t_down[0]) & (t_down[0] < 2.0)
+                & (jnp.linalg.norm(point[:2] - cam[:2]) <= REACH))
+    drop_ok = interact & (action == A.DROP) & (state.held >= 0) & (snap | place_ok)
+    dropped_q = jnp.where(snap, jnp.concatenate([gp, goal_quat[h]]), rest)
+    qpos = jnp.where(drop_ok, qpos.at[adr[h] + jnp.arange(7)].set(dropped_q), qpos)
+    placed = jnp.where(drop_ok, state.placed.at[h].set(~snap), state.placed)
+    held = jnp.where(drop_ok, -1, held)
+
+    # OPEN_CLOSE: toggle the openable at the point between its current and goal openness.
+    og = jnp.asarray(lay.openable_geoms)
+    o_half = f["geom_size"][og]
+    d_open = _point_box_distance(point, xpos[og], xmat[og], o_half)
+    o_cand = (f["open_valid"] & vis_open & (d_open <= POINT_RADIUS)
+              & (jnp.linalg.norm(xpos[og][:, :2] - state.xy, axis=-1)
+                 <= REACH + jnp.max(o_half, -1)))
+    k = jnp.argmin(jnp.where(o_cand, d_open, jnp.inf))
+    oq = jnp.asarray(lay.openable_qpos)[k]
+    cur, goal, start = state.qpos[oq], state.task.goal_qpos[oq], state.task.start_qpos[oq]
+    target = jnp.where(jnp.abs(cur - goal) > 1e-6, goal, start)
+    open_ok = interact & (action == A.OPEN_CLOSE) & jnp.any(o_cand)
+    qpos = jnp.where(open_ok, qpos.at[oq].set(target), qpos)
+
+    done_now = active & (action == A.DONE)
+    valid_action = (action >= 0) & (action < A.NUM_ACTIONS)
+    success = valid_action & (move_ok | ((action == A.ROTATE_LEFT) | (action == A.ROTATE_RIGHT))
+                              & active | look_ok | pick_ok | drop_ok | open_ok | done_now)
+    heading = jnp.where(valid_action, heading, state.heading)
+    new = state.replace(qpos=qpos, xy=xy, heading=heading, pitch=pitch, held=held,
+                        held_quat=held_quat, placed=placed,
+                        steps=state.steps + active.astype(jnp.int32),
+                        done=state.done | done_now)
+    return new.replace(obs=_observe(cfg, new, success))
+
+
+def tasks_from_dataset(arrays: dict, rows) -> Task:
+    """A batch of device Tasks (leading axis) for dataset rows `rows`."""
+    rows = np.asarray(rows)
+    s = arrays["scene_index"][rows]
+    fields = observe.device_fields({k: arrays[k][s] for k in observe.RENDER_FIELDS
+                                    + mjx_model.MODEL_FIELDS})
+    for k in ("obj_valid", "open_valid"):
+        fields[k] = jnp.asarray(arrays[k][s].astype(bool))
+    for k in ("obj_half", "open_qmax", "room_rects"):
+        fields[k] = jnp.asarray(arrays[k][s], jnp.float32)
+    return Task(fields=fields, goal_qpos=jnp.asarray(arrays["goal_qpos"][s], jnp.float32),
+                start_qpos=jnp.asarray(arrays["start_qpos"][rows], jnp.float32),
+                agent_start=jnp.asarray(arrays["agent_start"][rows], jnp.int32))
+
+
+def two_phase(cfg: EnvConfig, task: Task) -> tuple[State, State]:
+    """The walkthrough and unshuffle start states of one task (same start pose)."""
+    return reset(cfg, task, WALKTHROUGH), reset(cfg, task, UNSHUFFLE)
+
+
+def final_metric_states(cfg: EnvConfig, state: State) -> dict:
+    """The metrics' dict at the end of an episode (held objects count as missing)."""
+    lay = _static(cfg.family)["lay"]
+    held = jnp.arange(lay.cap.objects) == state.held
+    return truth.metric_state(lay, state.task.fields, state.qpos, held=held)
+
+
+def batched(cfg: EnvConfig):
+    """(reset, step) jitted and vmapped over rooms."""
+    r = jax.jit(jax.vmap(functools.partial(reset, cfg), in_axes=(0, 0)))
+    s = jax.jit(jax.vmap(functools.partial(step, cfg)))
+    return r, s
+
+
+def camera_matrix(state: State) -> jax.Array:
+    return camera_rotation(pose_of(state.xy, state.heading, state.pitch))

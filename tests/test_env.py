@@ -1,0 +1,168 @@
+"""The step function: navigation, interactions, two phases, bad actions, one trace."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import actions as A
+from envs import env as E
+from envs import metrics as mt
+from envs import template as tp
+from envs import truth
+from envs.camera import CameraConfig
+
+CFG = E.EnvConfig(family="roomr", camera=CameraConfig(resolution=24))
+
+
+@pytest.fixture(scope="module")
+def fns():
+    reset = jax.jit(functools.partial(E.reset, CFG))
+    step = jax.jit(functools.partial(E.step, CFG))
+    observe = jax.jit(lambda s: s.replace(obs=E._observe(CFG, s, True)))
+    return reset, step, observe
+
+
+def _task(arrays, row):
+    return jax.tree_util.tree_map(lambda x: x[0], E.tasks_from_dataset(arrays, [row]))
+
+
+def _energy(state):
+    lay = tp.template_model("roomr")[1]
+    g = truth.metric_state(lay, state.task.fields, state.task.goal_qpos)
+    return np.asarray(mt.room_energies(g, E.final_metric_states(CFG, state)))
+
+
+def _view_of(state, observe, target, slots_of_gid, want):
+    """A pose near `target` from which slot `want` is visible (brute force, test only)."""
+    for r in (0.5, 0.75, 1.0, 1.25):
+        for ang in np.linspace(0, 2 * np.pi, 12, endpoint=False):
+            xy = np.round((target[:2] + r * np.array([np.cos(ang), np.sin(ang)])) / 0.25) * 0.25
+            if E._blocked(CFG, state, jnp.asarray(xy, jnp.float32)):
+                continue
+            for h in range(4):
+                for p in (0, -1, -2):
+                    s = observe(state.replace(xy=jnp.asarray(xy, jnp.float32), heading=jnp.int32(h),
+                                              pitch=jnp.int32(p)))
+                    gid = np.asarray(s.obs["_geom_id"])
+                    if np.any(slots_of_gid[np.maximum(gid, 0)][gid >= 0] == want):
+                        return s
+    raise AssertionError("no view found")
+
+
+def test_reset_two_phases_and_observation(roomr_small, fns):
+    arrays, _ = roomr_small
+    reset, _, _ = fns
+    walk, unsh = E.two_phase(CFG, _task(arrays, 0))
+    np.testing.assert_array_equal(np.asarray(walk.obs["pose"]), np.asarray(unsh.obs["pose"]))
+    assert _energy(walk).sum() == 0 and _energy(unsh).sum() > 0
+    view = E.agent_view(walk.obs)
+    assert set(view) == {"rgb", "depth", "pose", "action_success", "holding"}
+    assert view["rgb"].dtype == jnp.uint8 and view["depth"].shape == (24, 24)
+    d = np.asarray(view["depth"])
+    assert np.all(np.isfinite(d)) and np.all(d > 0)
+
+
+def test_navigation_and_bad_actions(roomr_small, fns):
+    arrays, _ = roomr_small
+    reset, step, _ = fns
+    s = reset(_task(arrays, 2), E.UNSHUFFLE)
+    z = jnp.zeros(3)
+    s1 = step(s, A.ROTATE_LEFT, z)
+    assert int(s1.heading) == (int(s.heading) + 1) % 4 and bool(s1.obs["action_success"])
+    # walk until a wall stops the agent: the failed move reports failure and does not move
+    cur = s1
+    for _ in range(60):
+        nxt = step(cur, A.MOVE_AHEAD, z)
+        if not bool(nxt.obs["action_success"]):
+            np.testing.assert_array_equal(np.asarray(nxt.xy), np.asarray(cur.xy))
+            break
+        assert np.abs(np.linalg.norm(np.asarray(nxt.xy - cur.xy)) - 0.25) < 1e-5
+        cur = nxt
+    else:
+        raise AssertionError("never hit anything in 60 moves")
+    up = step(step(s, A.LOOK_UP, z), A.LOOK_UP, z)  # +30 is the limit
+    assert int(up.pitch) == 1 and not bool(up.obs["action_success"])
+    for bad in (-1, 9, 1000):
+        b = step(s, bad, z)
+        assert not bool(b.obs["action_success"])
+        np.testing.assert_array_equal(np.asarray(b.qpos), np.asarray(s.qpos))
+        assert int(b.heading) == int(s.heading)
+    d = step(s, A.DONE, z)
+    assert bool(d.done)
+    after = step(d, A.ROTATE_LEFT, z)
+    assert int(after.heading) == int(d.heading) and not bool(after.obs["action_success"])
+
+
+def test_pickup_and_snap_drop_fix_a_moved_object(roomr_small, fns):
+    arrays, _ = roomr_small
+    reset, step, observe = fns
+    lay = tp.template_model("roomr")[1]
+    row = 0  # episode 0 of a scene: one object moved
+    i = int(np.flatnonzero(arrays["moved"][row])[0])
+    s = reset(_task(arrays, row), E.UNSHUFFLE)
+    geom_obj = np.full(tp.template_model("roomr")[0].ngeom, -1)
+    for k, parts in enumerate(lay.obj_parts):
+        geom_obj[parts] = k
+    now, _ = truth.object_poses(lay, s.qpos)
+    goal, _ = truth.object_poses(lay, s.task.goal_qpos)
+    e0 = _energy(s)
+    assert e0[i] > 0
+    # walkthrough: interactions always fail
+    w = _view_of(reset(_task(arrays, row), E.WALKTHROUGH), observe, np.asarray(goal[i]),
+                 geom_obj, i)
+    assert not bool(step(w, A.PICKUP, goal[i]).obs["action_success"])
+    v = _view_of(s, observe, np.asarray(now[i]), geom_obj, i)
+    far = step(v, A.PICKUP, now[i] + jnp.array([0.0, 0.0, 3.0]))
+    assert not bool(far.obs["action_success"])  # the point is not near the object
+    p = step(v, A.PICKUP, now[i])
+    assert bool(p.obs["action_success"]) and bool(p.obs["holding"]) and int(p.held) == i
+    assert _energy(p)[i] == 1.0  # held: missing until put down
+    # a pose from which the goal place is visible: find it with the object shown at its goal
+    adr = jnp.asarray(lay.obj_qpos[i]) + jnp.arange(7)
+    probe = p.replace(qpos=p.qpos.at[adr].set(p.task.goal_qpos[adr]))
+    seen = _view_of(probe, observe, np.asarray(goal[i]), geom_obj, i)
+    q = observe(p.replace(xy=seen.xy, heading=seen.heading, pitch=seen.pitch))
+    dropped = step(q, A.DROP, goal[i])
+    assert bool(dropped.obs["action_success"]) and not bool(dropped.obs["holding"])
+    e1 = _energy(dropped)
+    assert e1[i] == 0.0
+    assert np.all(e1[np.arange(len(e1)) != i] <= e0[np.arange(len(e0)) != i] + 1e-6)
+
+
+def test_open_close_fixes_an_openness_change(roomr_small, fns):
+    arrays, _ = roomr_small
+    reset, step, observe = fns
+    lay = tp.template_model("roomr")[1]
+    row = 1  # odd episode: one openness change
+    k = int(np.flatnonzero(arrays["open_changed"][row])[0])
+    s = reset(_task(arrays, row), E.UNSHUFFLE)
+    xpos, xmat = E._kinematics(CFG, s.task.fields, s.qpos)
+    g = int(lay.openable_geoms[k])
+    geom_open = np.full(tp.template_model("roomr")[0].ngeom, -1)
+    geom_open[lay.openable_geoms] = np.arange(lay.num_openables)
+    v = _view_of(s, observe, np.asarray(xpos[g]), geom_open, k)
+    e0 = _energy(s)
+    assert e0[lay.cap.objects + k] == 1.0
+    o = step(v, A.OPEN_CLOSE, xpos[g])
+    assert bool(o.obs["action_success"])
+    assert _energy(o)[lay.cap.objects + k] == 0.0
+    back = step(observe(o), A.OPEN_CLOSE, xpos[g])  # toggles back to the shuffled openness
+    assert _energy(back)[lay.cap.objects + k] == 1.0
+
+
+def test_one_trace_for_a_batch(roomr_small):
+    arrays, _ = roomr_small
+    reset, step = E.batched(CFG)
+    t1 = E.tasks_from_dataset(arrays, [0, 3])
+    t2 = E.tasks_from_dataset(arrays, [55, 97])
+    s1 = reset(t1, jnp.ones(2, jnp.int32))
+    before = step._cache_size()
+    a = step(s1, jnp.array([A.MOVE_AHEAD, 42]), jnp.zeros((2, 3)))
+    b = step(reset(t2, jnp.ones(2, jnp.int32)), jnp.array([A.ROTATE_LEFT, A.DONE]),
+             jnp.zeros((2, 3)))
+    assert step._cache_size() - before == 1
+    assert not bool(a.obs["action_success"][1]) and bool(b.done[1])
+    assert np.all(np.isfinite(np.asarray(b.obs["depth"])))

@@ -1,0 +1,320 @@
+"""Contrastive pair data for the geometric encoder: partial views of library objects.
+
+A *view* is what a depth camera sees of one object instance: the instance's parts (box, box,
+sphere, capsule slots, ``envs.objects``) form a 4-geom ``GeomTable`` placed at the origin
+under a random rotation about +z (objects in the rooms stand upright on surfaces, so yaw is
+the rotation the diff-cloud meets; nothing supports the object, so its bottom can be seen
+from below). A pinhole grid of ``grid x grid`` rays from a camera 0.6-2.5 m away (azimuth
+uniform, elevation -15..75 deg, looking at the object's centre, field of view fitted to the
+object's bounding sphere) is cast with ``envs.render.raycast``; the hits are brought to
+``num_points`` by farthest point sampling from a random start (``resample_points``, as the
+agent resamples entities), then Gaussian noise (sigma 5 mm per coordinate) is added and 20%
+of the valid points are deleted (marked invalid). Points are in world coordinates (metres).
+
+A *pair* is two views with independent cameras, rotations, noise and deletions: of the same
+instance (label 1) or of two different instances (label 0), half of the negatives being
+instances of the same family that differ only in their size/shape parameters. Pair ``k``
+is positive when ``k % 2 == 0``, a same-family negative when ``k % 4 == 1`` and a
+different-family negative when ``k % 4 == 3``.
+
+Each split draws its own instance pool (family ``i % NUM_FAMILIES`` for pool index ``i``)
+from its own seed, so train and test instances are disjoint. Everything is seeded: a view's
+PRNG key is ``fold_in(fold_in(PRNGKey(seed), split), view)``, independent of the chunking.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cavr_jax.pointnet2 import resample_points
+from envs.objects import NUM_FAMILIES, quat_to_mat, sample_instance
+from envs.render import BOX, CAPSULE, SPHERE, GeomTable, raycast
+
+SPLITS = ("train", "test")
+GEOM_TYPES = (BOX, BOX, SPHERE, CAPSULE)  # the part slots of envs.objects, in order
+FORMAT_VERSION = 1
+TEST_FRACTION = 1.0 / 11.0  # 77,000 pairs -> 70,000 train + 7,000 test
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewConfig:
+    """How a view is rendered and augmented (hashable: a jit static argument).
+
+    Attributes:
+      num_points: points per view (the encoder's ``num_points``).
+      grid: rays per image side.
+      dist_range: camera distance from the object centre, metres.
+      elev_range_deg: camera elevation above the object centre, degrees.
+      fov_margin: half field of view covers this many bounding-sphere radii.
+      noise_sigma: Gaussian noise per coordinate, metres.
+      delete_fraction: share of the valid points marked invalid.
+    """
+
+    num_points: int = 256
+    grid: int = 48
+    dist_range: tuple[float, float] = (0.6, 2.5)
+    elev_range_deg: tuple[float, float] = (-15.0, 75.0)
+    fov_margin: float = 1.15
+    noise_sigma: float = 0.005
+    delete_fraction: float = 0.2
+
+
+@dataclasses.dataclass
+class InstancePool:
+    """Geometry of a split's instances (numpy; index i has family ``i % NUM_FAMILIES``).
+
+    Attributes:
+      family: (I,) int32.
+      size: (I, 4, 3) float32 part sizes.
+      pos: (I, 4, 3) float32 part positions in the object frame.
+      rot: (I, 4, 3, 3) float32 part rotations in the object frame.
+      active: (I, 4) bool.
+      radius: (I,) float32 bounding-sphere radius (norm of the box half-extents).
+    """
+
+    family: np.ndarray
+    size: np.ndarray
+    pos: np.ndarray
+    rot: np.ndarray
+    active: np.ndarray
+    radius: np.ndarray
+
+
+@dataclasses.dataclass
+class PairSplit:
+    """The pairs of one split and the pool their instances come from.
+
+    Attributes:
+      points_a, points_b: (P, N, 3) float32 world points of the two views.
+      valid_a, valid_b: (P, N) bool.
+      label: (P,) int32, 1 for same instance.
+      inst_a, inst_b: (P,) int32 indices into ``pool``.
+      pool: InstancePool.
+    """
+
+    points_a: np.ndarray
+    valid_a: np.ndarray
+    points_b: np.ndarray
+    valid_b: np.ndarray
+    label: np.ndarray
+    inst_a: np.ndarray
+    inst_b: np.ndarray
+    pool: InstancePool
+
+    def __len__(self) -> int:
+        return int(self.label.shape[0])
+
+
+def split_sizes(pairs: int, test_fraction: float = TEST_FRACTION) -> tuple[int, int]:
+    """(train, test) pair counts for ``pairs`` in all: 77,000 -> (70,000, 7,000)."""
+    n_test = max(2, int(round(pairs * test_fraction)))
+    return pairs - n_test, n_test
+
+
+def make_pool(n_instances: int, seed: int, split: int) -> InstancePool:
+    """Draws ``n_instances`` instances, families cycling, from ``default_rng([seed, split])``."""
+    rng = np.random.default_rng([seed, split])
+    inst = [sample_instance(rng, i % NUM_FAMILIES) for i in range(n_instances)]
+    rot = np.array([[quat_to_mat(q) for q in o.quat] for o in inst], np.float32)
+    return InstancePool(
+        family=np.array([o.family for o in inst], np.int32),
+        size=np.array([o.size for o in inst], np.float32),
+        pos=np.array([o.pos for o in inst], np.float32),
+        rot=rot,
+        active=np.array([o.active for o in inst], bool),
+        radius=np.array([np.linalg.norm(o.half_extents) for o in inst], np.float32),
+    )
+
+
+def _partners(rng: np.random.Generator, n_pairs: int, n_pool: int) -> tuple[np.ndarray, ...]:
+    """Pair labels and instance indices following the k % 4 pattern of the module doc."""
+    k = np.arange(n_pairs)
+    label = (k % 2 == 0).astype(np.int32)
+    a = rng.integers(0, n_pool, n_pairs)
+    per_family = n_pool // NUM_FAMILIES
+    same = (a + NUM_FAMILIES * rng.integers(1, per_family, n_pairs)) % n_pool
+    other = a + rng.integers(1, NUM_FAMILIES, n_pairs) + NUM_FAMILIES * rng.integers(
+        0, per_family, n_pairs
+    )
+    b = np.where(label == 1, a, np.where(k % 4 == 1, same, other % n_pool))
+    return label, a.astype(np.int32), b.astype(np.int32)
+
+
+def _rot_z(angle: jax.Array) -> jax.Array:
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+    return jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
+                      jnp.stack([zero, zero, one])])
+
+
+def render_view(key, size, pos, rot, active, radius, cfg: ViewConfig):
+    """One augmented partial view of one instance.
+
+    Args:
+      key: PRNG key.
+      size: (4, 3) part sizes; pos: (4, 3) and rot: (4, 3, 3) parts in the object frame.
+      active: (4,) bool parts used; radius: () bounding-sphere radius, metres.
+      cfg: static ViewConfig.
+
+    Returns:
+      points (num_points, 3) float32 world coordinates and valid (num_points,) bool.
+    """
+    k_yaw, k_dist, k_az, k_el, k_fps, k_noise, k_del = jax.random.split(key, 7)
+    r_obj = _rot_z(jax.random.uniform(k_yaw, (), maxval=2 * jnp.pi))
+    xpos = pos @ r_obj.T
+    xmat = jnp.einsum("ij,gjk->gik", r_obj, rot)
+    dist = jax.random.uniform(k_dist, (), minval=cfg.dist_range[0], maxval=cfg.dist_range[1])
+    az = jax.random.uniform(k_az, (), maxval=2 * jnp.pi)
+    el = jnp.deg2rad(jax.random.uniform(
+        k_el, (), minval=cfg.elev_range_deg[0], maxval=cfg.elev_range_deg[1]))
+    origin = dist * jnp.stack([jnp.cos(el) * jnp.cos(az), jnp.cos(el) * jnp.sin(az), jnp.sin(el)])
+    fwd = -origin / dist
+    right = jnp.stack([-jnp.sin(az), jnp.cos(az), 0.0])  # horizontal, perpendicular to fwd
+    up = jnp.cross(right, fwd)
+    half = jnp.arcsin(jnp.minimum(cfg.fov_margin * radius / dist, 0.95))
+    u = (jnp.arange(cfg.grid, dtype=jnp.float32) + 0.5) / cfg.grid * 2.0 - 1.0
+    uu, vv = jnp.meshgrid(u, -u)
+    dirs = (fwd + jnp.tan(half) * (uu.reshape(-1, 1) * right + vv.reshape(-1, 1) * up))
+    dirs = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
+    table = GeomTable(GEOM_TYPES, size, jnp.ones((4, 4), jnp.float32),
+                      jnp.zeros((4, 4), jnp.float32), active)
+    t, _ = raycast(xpos, xmat, table, origin, dirs)
+    hit = jnp.isfinite(t)
+    cloud = origin + jnp.where(hit, t, 0.0)[:, None] * dirs
+    points, valid = resample_points(cloud, hit, cfg.num_points, k_fps)
+    points = points + cfg.noise_sigma * jax.random.normal(k_noise, points.shape)
+    score = jnp.where(valid, jax.random.uniform(k_del, valid.shape), 2.0)
+    rank = jnp.argsort(jnp.argsort(score))
+    n_delete = jnp.floor(cfg.delete_fraction * jnp.sum(valid)).astype(jnp.int32)
+    return points.astype(jnp.float32), valid & (rank >= n_delete)
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _render_chunk(base_key, view_index, cfg: ViewConfig, size, pos, rot, active, radius):
+    keys = jax.vmap(lambda i: jax.random.fold_in(base_key, i))(view_index)
+    fn = lambda k, s, p, r, a, rad: render_view(k, s, p, r, a, rad, cfg)
+    return jax.vmap(fn)(keys, size, pos, rot, active, radius)
+
+
+def render_views(pool: InstancePool, instance: np.ndarray, seed: int, split: int,
+                 cfg: ViewConfig, chunk: int = 512, progress=None) -> tuple[np.ndarray, ...]:
+    """Renders view ``v`` of instance ``instance[v]`` for all v, in fixed-size chunks.
+
+    Returns:
+      points (V, N, 3) float32 and valid (V, N) bool.
+    """
+    n = len(instance)
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), split)
+    points = np.zeros((n, cfg.num_points, 3), np.float32)
+    valid = np.zeros((n, cfg.num_points), bool)
+    chunk = max(1, min(chunk, n))
+    for start in range(0, n, chunk):
+        idx = np.arange(start, start + chunk)
+        inst = instance[np.minimum(idx, n - 1)]  # the last chunk is padded to a fixed shape
+        p, v = _render_chunk(base, jnp.asarray(idx, jnp.int32), cfg, pool.size[inst],
+                             pool.pos[inst], pool.rot[inst], pool.active[inst], pool.radius[inst])
+        stop = min(start + chunk, n)
+        points[start:stop] = np.asarray(p)[: stop - start]
+        valid[start:stop] = np.asarray(v)[: stop - start]
+        if progress is not None:
+            progress(stop - start)
+    return points, valid
+
+
+def make_split(split: str, n_pairs: int, seed: int, cfg: ViewConfig = ViewConfig(),
+               progress=None) -> PairSplit:
+    """Generates the pairs of ``split`` ("train" or "test"); the pool holds ~1 instance a pair.
+
+    The test split depends only on ``(n_pairs, seed, cfg)``, not on the train split's size.
+    """
+    sid = SPLITS.index(split)
+    n_pool = NUM_FAMILIES * max(2, math.ceil(n_pairs / NUM_FAMILIES))
+    pool = make_pool(n_pool, seed, sid)
+    label, a, b = _partners(np.random.default_rng([seed, sid, 7]), n_pairs, n_pool)
+    inst = np.stack([a, b], axis=1).reshape(-1)  # view 2k is side a of pair k, 2k+1 side b
+    points, valid = render_views(pool, inst, seed, sid, cfg, progress=progress)
+    points, valid = points.reshape(n_pairs, 2, -1, 3), valid.reshape(n_pairs, 2, -1)
+    return PairSplit(points[:, 0], valid[:, 0], points[:, 1], valid[:, 1], label, a, b, pool)
+
+
+_PAIR_FIELDS = ("points_a", "valid_a", "points_b", "valid_b", "label", "inst_a", "inst_b")
+_POOL_FIELDS = tuple(f.name for f in dataclasses.fields(InstancePool))
+
+
+def _meta(pairs: int, seed: int, cfg: ViewConfig) -> np.ndarray:
+    row = [FORMAT_VERSION, pairs, seed, cfg.num_points, cfg.grid, *cfg.dist_range,
+           *cfg.elev_range_deg, cfg.fov_margin, cfg.noise_sigma, cfg.delete_fraction]
+    return np.array(row, np.float64)
+
+
+def save_pairs(path: str | os.PathLike, splits: dict[str, PairSplit], meta: np.ndarray) -> None:
+    """Writes the splits to one npz (temporary name, then rename; no pickled objects)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {"meta": meta}
+    for name, s in splits.items():
+        arrays.update({f"{name}/{f}": getattr(s, f) for f in _PAIR_FIELDS})
+        arrays.update({f"{name}/pool_{f}": getattr(s.pool, f) for f in _POOL_FIELDS})
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _load(path: Path, meta: np.ndarray) -> dict[str, PairSplit] | None:
+    """The cached splits if ``path`` holds them for exactly ``meta``, else None."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "meta" not in z or not np.array_equal(z["meta"], meta):
+                return None
+            return {
+                name: PairSplit(
+                    *(z[f"{name}/{f}"] for f in _PAIR_FIELDS),
+                    pool=InstancePool(*(z[f"{name}/pool_{f}"] for f in _POOL_FIELDS)),
+                )
+                for name in SPLITS
+            }
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def load_or_make_pairs(path: str | os.PathLike | None, pairs: int, seed: int,
+                       cfg: ViewConfig = ViewConfig(), progress: bool = False
+                       ) -> dict[str, PairSplit]:
+    """Both splits of ``pairs`` pairs, read from the npz cache at ``path`` when it matches.
+
+    A missing, damaged or differently configured cache is (re)generated and written.
+    """
+    meta = _meta(pairs, seed, cfg)
+    if path is not None and Path(path).is_file():
+        cached = _load(Path(path), meta)
+        if cached is not None:
+            return cached
+    sizes = dict(zip(SPLITS, split_sizes(pairs)))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=2 * pairs, desc="rendering views", unit="view")
+    splits = {
+        name: make_split(name, n, seed, cfg, progress=bar.update if bar else None)
+        for name, n in sizes.items()
+    }
+    if bar is not None:
+        bar.close()
+    if path is not None:
+        save_pairs(path, splits, meta)
+    return splits
