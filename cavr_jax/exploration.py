@@ -41,8 +41,9 @@ reached within ``retrace_patience`` steps, is skipped for the next reachable, di
 ``align[u]`` is the walkthrough frame index aligned with unshuffle frame ``u``, or -1.
 
 Memory per room (``state_memory_bytes``): ``6 n_x n_y + 2 L_x L_y + 20 T_w + 4 (T_u + 1) + 62``
-bytes (maps; blocked + attempts; recorded poses; alignment; scalars). A step also holds the
-wedge gather, ``L_x L_y 4 K`` floats with ``K`` the wedge size (``wedge_size``).
+bytes (maps; blocked + attempts; recorded poses; alignment; scalars). A step's transients
+are a few ``L_x L_y 4`` arrays (the wedge max is ``4 K`` static shifted slices, ``K`` =
+``wedge_size``, 97 blocks for a 3 m radius at 0.25 m) and one frame of ``H W`` points.
 """
 
 from __future__ import annotations
@@ -264,10 +265,14 @@ def _wedge_scores(value: Array, eps: Array, cfg: ExploreConfig) -> Array:
     r = int(np.abs(offs).max())
     lx, ly = value.shape
     vp = jnp.pad(value, r)
-    a = jnp.arange(lx)[:, None, None, None] + r + offs[None, None, :, :, 0]
-    b = jnp.arange(ly)[None, :, None, None] + r + offs[None, None, :, :, 1]
-    g = jnp.where(jnp.asarray(dist) <= eps, vp[a, b], 0.0)
-    return g.max(axis=-1)
+    out = []
+    for h in range(4):  # static: K shifted slices per heading (no (Lx, Ly, 4, K) gather)
+        acc = jnp.zeros((lx, ly), jnp.float32)
+        for (da, db), d in zip(offs[h], dist):
+            shifted = vp[r + da : r + da + lx, r + db : r + db + ly]
+            acc = jnp.maximum(acc, jnp.where(d <= eps, shifted, 0.0))
+        out.append(acc)
+    return jnp.stack(out, axis=-1)
 
 
 def _count_attempts(attempts, value, pos, heading, eps, cfg):

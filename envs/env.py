@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from mujoco import mjx
 
 from envs import actions as A
 from envs import mjx_model, observe
@@ -28,6 +29,7 @@ from envs import template as tp
 from envs import truth
 from envs.camera import CameraConfig, camera_rotation
 from envs.render import raycast
+from envs.render_ref import render_ref
 
 WALKTHROUGH, UNSHUFFLE = 0, 1
 STEP = 0.25  # m per move
@@ -42,8 +44,18 @@ BAND = (0.03, 1.8)  # heights at which geometry blocks the agent's disc
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
+    """Static environment configuration.
+
+    Attributes:
+      family: template family, 'roomr' or 'mrmir'.
+      camera: the agent's camera.
+      renderer: 'fast' (the fused ray caster) or 'ref' (vmapped `mjx.ray`: depth and geom id
+        only, RGB black; the reference for benchmarks).
+    """
+
     family: str = "roomr"
     camera: CameraConfig = CameraConfig(resolution=64)
+    renderer: str = "fast"
 
 
 @struct.dataclass
@@ -100,9 +112,18 @@ def _kinematics(cfg: EnvConfig, fields, qpos):
 
 def _observe(cfg: EnvConfig, state: State, success) -> dict:
     f = state.task.fields
-    xpos, xmat = _kinematics(cfg, f, state.qpos)
-    frame = observe.render(xpos, xmat, observe.room_table(cfg.family, f),
-                           pose_of(state.xy, state.heading, state.pitch), cfg.camera)
+    pose = pose_of(state.xy, state.heading, state.pitch)
+    if cfg.renderer == "ref":
+        st = _static(cfg.family)
+        m = mjx_model.with_fields(st["mx"], f)
+        d = mjx.kinematics(m, mjx.make_data(m).replace(qpos=state.qpos))
+        table = observe.room_table(cfg.family, f)
+        frame = render_ref(st["mx"], d, pose, cfg.camera, geom_size=f["geom_size"],
+                           active=table.active)
+        frame["rgb"] = jnp.zeros(frame["depth"].shape + (3,), jnp.uint8)
+    else:
+        xpos, xmat = _kinematics(cfg, f, state.qpos)
+        frame = observe.render(xpos, xmat, observe.room_table(cfg.family, f), pose, cfg.camera)
     return {"rgb": frame["rgb"], "depth": frame["depth"],
             "pose": pose_of(state.xy, state.heading, state.pitch),
             "action_success": jnp.asarray(success, bool), "holding": state.held >= 0,

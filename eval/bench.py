@@ -50,16 +50,57 @@ def main(argv) -> int:
     r.add_argument("--chunks", default="1", help="comma-separated fast-path chunk sizes")
     r.add_argument("--skip-ref", action="store_true")
     r.add_argument("--json", default=None, help="also write the record here")
+    t = sub.add_parser("step", help="room-steps/s of the env step, fast path and reference")
+    t.add_argument("--batch", type=int, default=64)
+    t.add_argument("--resolution", type=int, default=64)
+    t.add_argument("--reps", type=int, default=5)
+    t.add_argument("--skip-ref", action="store_true")
+    t.add_argument("--json", default=None, help="also write the record here")
     a = p.parse_args(argv)
     if a.batch <= 0 or a.resolution <= 0:
         from eval.errors import UsageError
         raise UsageError(f"--batch and --resolution must be positive, got {a.batch} and "
                          f"{a.resolution}.")
-    chunks = tuple(None if c.lower() == "none" else int(c) for c in a.chunks.split(","))
-    rec = bench_render.run(a.batch, a.resolution, a.reps, chunks, scene_fn=roomr_scene,
-                           skip_ref=a.skip_ref)
-    rec["scene"] = "roomr template (generated val scene 0)"
+    if a.what == "step":
+        rec = bench_step(a.batch, a.resolution, a.reps, a.skip_ref)
+    else:
+        chunks = tuple(None if c.lower() == "none" else int(c) for c in a.chunks.split(","))
+        rec = bench_render.run(a.batch, a.resolution, a.reps, chunks, scene_fn=roomr_scene,
+                               skip_ref=a.skip_ref)
+    rec["scene"] = "roomr template (generated val scenes)"
     print(json.dumps(rec))
     if a.json:
         write_json_atomic(a.json, rec)
     return 0
+
+
+def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool) -> dict:
+    """Room-steps/s of the env step (render included), fast path and reference."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs import actions as A
+    from envs import env as E
+    from envs.camera import CameraConfig
+
+    arrays, _ = ds.generate("roomr", "val", episodes=8, seed=0, workers=1)
+    rows = np.arange(batch) % len(arrays["episode_id"])
+    tasks = E.tasks_from_dataset(arrays, rows)
+    rng = np.random.default_rng(0)
+    acts = jnp.asarray(rng.choice([A.MOVE_AHEAD, A.ROTATE_LEFT, A.ROTATE_RIGHT, A.LOOK_DOWN,
+                                   A.LOOK_UP], batch), jnp.int32)
+    pts = jnp.zeros((batch, 3), jnp.float32)
+    dev = jax.devices()[0]
+    rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
+           "resolution": resolution, "reps": reps, "jax": jax.__version__}
+    for name in ("fast",) + (() if skip_ref else ("ref",)):
+        cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer=name)
+        reset, step = E.batched(cfg)
+        s = reset(tasks, jnp.ones(batch, jnp.int32))
+        first, med = bench_render._time(step, (s, acts, pts), reps)
+        rec[name] = {"room_steps_per_s": batch / med, "median_s": med, "first_s": first}
+    if "ref" in rec:
+        rec["ratio"] = rec["fast"]["room_steps_per_s"] / rec["ref"]["room_steps_per_s"]
+    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+    rec["peak_bytes"] = None if not stats else stats.get("peak_bytes_in_use")
+    return rec

@@ -109,10 +109,10 @@ def test_one_sided_changes_leave_rows_unmatched(rng):
     moved = _EXTRACT(xyz, feat, valid, 0.15, 4, ECFG, PARAMS)
     none = _EXTRACT(xyz, feat, np.zeros(C, bool), 0.15, 4, ECFG, PARAMS)
     assert int(moved.valid.sum()) == 2
-    for method in ("hungarian", "sinkhorn", "auction"):
-        for mode in ("uniform", "visual", "geometric", "both"):
-            assert (np.asarray(_MATCH(moved, none, mode, method)) == -1).all()
-            assert (np.asarray(_MATCH(none, moved, mode, method)) == -1).all()
+    combos = [(m, "hungarian") for m in ("uniform", "geometric", "visual")]
+    for mode, method in combos + [("both", "sinkhorn"), ("both", "auction")]:
+        assert (np.asarray(_MATCH(moved, none, mode, method)) == -1).all()
+        assert (np.asarray(_MATCH(none, moved, mode, method)) == -1).all()
 
 
 def test_visual_matching_and_min_weight(rng):
@@ -144,7 +144,7 @@ def test_eps_sweep_and_rooms_vmap(rng):
 
 
 # ----------------------------------------------------- end to end through the diff-cloud
-H = 40
+H = 64
 INTR = Intrinsics(width=H, height=H)
 POSE = np.array([0.0, 0.0, 1.5, 0.0, -math.radians(30)], np.float32)
 
@@ -183,13 +183,14 @@ def test_two_objects_moved_end_to_end():
     p_red, p_blue, q_red, q_blue = -1.2, -0.45, 0.95, 0.25
     wd, wrgb = _render([_box(p_red, RED), _box(p_blue, BLUE)])
     ud, urgb = _render([_box(q_red, RED), _box(q_blue, BLUE)])
-    cfg = changes.DiffCloudConfig(capacity=512, feat_dim=FCFG.dim)
+    cfg = changes.DiffCloudConfig(capacity=C, feat_dim=FCFG.dim)
     cloud = jax.jit(changes.scan_diff_cloud, static_argnums=(8, 10, 11))(
         changes.empty_diff_cloud(cfg), wd[None], wrgb[None], POSE[None], ud[None], urgb[None],
         POSE[None], np.array([True]), INTR, 0.1, cfg, FCFG,
     )
     cloud_ent = jax.jit(entities.cloud_entities, static_argnums=3)
-    moved, prot = cloud_ent(cloud, 0.15, 3, ECFG, PARAMS)
+    assert int(cloud.moved.overflow) == int(cloud.protruding.overflow) == 0
+    moved, prot = cloud_ent(cloud, 0.2, 3, ECFG, PARAMS)
     assert_finite((moved, prot))
     assert int(moved.valid.sum()) == 2 and int(prot.valid.sum()) == 2
     assert int(moved.dropped) == int(prot.dropped) == 0

@@ -116,7 +116,7 @@ class PairSplit:
 
 def split_sizes(pairs: int, test_fraction: float = TEST_FRACTION) -> tuple[int, int]:
     """(train, test) pair counts for ``pairs`` in all: 77,000 -> (70,000, 7,000)."""
-    n_test = max(2, int(round(pairs * test_fraction)))
+    n_test = max(2, round(pairs * test_fraction))
     return pairs - n_test, n_test
 
 

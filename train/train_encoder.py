@@ -23,7 +23,6 @@ seed, epoch e shuffles with ``default_rng([seed, e])``, and the pairs are seeded
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -38,15 +37,24 @@ import optax
 
 from cavr_jax.encoder_io import ENCODER_SUBDIR, save_encoder
 from cavr_jax.pointnet2 import EncoderConfig, PointNet2Encoder, encode_batch, init_encoder
+from train.cli_args import Parser, UsageError, int_at_least
 from train.metrics import accuracy_at, best_threshold, roc_auc
 from train.pairs import PairSplit, ViewConfig, load_or_make_pairs, split_sizes
-from train.run_files import HISTORY_KEYS, RunError, load_state, plot_curves, save_state, write_json
+from train.run_files import (
+    HISTORY_KEYS,
+    RunError,
+    load_state,
+    plot_curves,
+    save_state,
+    write_json,
+)
 
 ADAM = {"learning_rate": 1e-3, "b1": 0.9, "b2": 0.999, "eps": 1e-8}
 MARGIN = 0.3
 DEFAULT_EPOCHS = 100
 DEFAULT_BATCH = 64
 EVAL_BATCH = 256
+DEFAULT_CONFIG = EncoderConfig()
 
 
 def pair_loss(params, config: EncoderConfig, batch, margin: float):
@@ -104,11 +112,22 @@ def pair_similarity(params, config: EncoderConfig, split: PairSplit, batch: int 
 
 
 def evaluate(params, config: EncoderConfig, split: PairSplit, limit: int | None = None) -> dict:
-    """ROC AUC, best-threshold accuracy and that threshold on (the first ``limit``) pairs."""
+    """Metrics on (the first ``limit``) pairs of ``split``.
+
+    Returns:
+      dict: auc, accuracy (at the best threshold), threshold, auc_same_family and
+      auc_other_family (positives against only the same-family or only the other-family
+      negatives), pairs, similarity (P,).
+    """
     sims = pair_similarity(params, config, split, limit=limit)
     labels = split.label[: sims.size]
+    fam = split.pool.family
+    same_family = fam[split.inst_a[: sims.size]] == fam[split.inst_b[: sims.size]]
     acc, thr = best_threshold(sims, labels)
+    sub = lambda keep: roc_auc(sims[keep], labels[keep])
     return {"auc": roc_auc(sims, labels), "accuracy": acc, "threshold": thr,
+            "auc_same_family": sub((labels == 1) | same_family),
+            "auc_other_family": sub((labels == 1) | ~same_family),
             "pairs": int(sims.size), "similarity": sims}
 
 
@@ -144,7 +163,7 @@ def _json_float(x: float):
 
 def train_and_evaluate(out_dir, pairs: int = 77000, epochs: int = DEFAULT_EPOCHS,
                        seed: int = 0, batch_size: int = DEFAULT_BATCH,
-                       config: EncoderConfig = EncoderConfig(), progress: bool = True, *,
+                       config: EncoderConfig = DEFAULT_CONFIG, progress: bool = True, *,
                        views: ViewConfig | None = None, margin: float = MARGIN,
                        eval_every: int = 1, max_epochs_this_call: int | None = None) -> dict:
     """Trains (or resumes) the run in ``out_dir`` and returns its metrics.
@@ -281,6 +300,8 @@ def _final_metrics(params, config, train, test, history, last_eval, run_config,
         metrics.update({
             "test_auc": last_eval["auc"], "test_accuracy": last_eval["accuracy"],
             "test_threshold": last_eval["threshold"],
+            "test_auc_same_family_negatives": last_eval["auc_same_family"],
+            "test_auc_other_family_negatives": last_eval["auc_other_family"],
             "train_threshold": held["threshold"],
             "test_accuracy_at_train_threshold": accuracy_at(
                 last_eval["similarity"], test.label, held["threshold"]),
@@ -289,37 +310,15 @@ def _final_metrics(params, config, train, test, history, last_eval, run_config,
     return metrics
 
 
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one sentence instead of usage + message
-        raise _UsageError(message[0].upper() + message[1:].rstrip(".") + ".")
-
-
-def _int_at_least(name: str, low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{name} must be at least {low}, got {value}")
-        return value
-
-    return parse
-
-
 def main(argv: list[str] | None = None) -> int:
     """``cavr train-encoder``: returns 0 on success, 2 on a bad argument."""
-    parser = _Parser(prog="cavr train-encoder",
-                     description="Train the PointNet++ geometric encoder on contrastive pairs.")
+    parser = Parser(prog="cavr train-encoder",
+                    description="Train the PointNet++ geometric encoder on contrastive pairs.")
     parser.add_argument("--out", required=True, help="run folder (resumes if it holds one)")
-    parser.add_argument("--pairs", type=_int_at_least("--pairs", 100), default=77000)
-    parser.add_argument("--epochs", type=_int_at_least("--epochs", 1), default=DEFAULT_EPOCHS)
-    parser.add_argument("--seed", type=_int_at_least("--seed", 0), default=0)
-    parser.add_argument("--batch-size", type=_int_at_least("--batch-size", 1),
+    parser.add_argument("--pairs", type=int_at_least("--pairs", 100), default=77000)
+    parser.add_argument("--epochs", type=int_at_least("--epochs", 1), default=DEFAULT_EPOCHS)
+    parser.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
+    parser.add_argument("--batch-size", type=int_at_least("--batch-size", 1),
                         default=DEFAULT_BATCH)
     parser.add_argument("--encoder-config", default=None,
                         help="JSON of an EncoderConfig (default: the default network)")
@@ -328,19 +327,21 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
         out = Path(args.out)
         if out.exists() and not out.is_dir():
-            raise _UsageError(f"--out {out} exists and is not a folder.")
+            raise UsageError(f"--out {out} exists and is not a folder.")
         config = EncoderConfig()
         if args.encoder_config is not None:
             try:
                 config = EncoderConfig.from_dict(json.loads(Path(args.encoder_config).read_text()))
             except (OSError, ValueError, TypeError) as err:
-                raise _UsageError(f"--encoder-config {args.encoder_config} is not a readable "
-                                  f"EncoderConfig JSON ({type(err).__name__}).") from None
+                raise UsageError(f"--encoder-config {args.encoder_config} is not a readable "
+                                 f"EncoderConfig JSON ({type(err).__name__}).") from None
         metrics = train_and_evaluate(out, args.pairs, args.epochs, args.seed, args.batch_size,
                                      config, progress=not args.quiet)
-    except (_UsageError, RunError) as err:
+    except (UsageError, RunError) as err:
         print(f"cavr train-encoder: {err}", file=sys.stderr)
         return 2
+    except SystemExit as done:  # --help
+        return int(done.code or 0)
     print(f"test pairs {metrics['test_pairs']}: accuracy {metrics.get('test_accuracy', 0):.4f}"
           f" (best threshold), ROC AUC {metrics.get('test_auc', 0):.4f}; wrote {out}")
     return 0

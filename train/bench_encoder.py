@@ -1,0 +1,149 @@
+"""Benchmark of the geometric encoder: training pairs/s and embedding clouds/s.
+
+    cavr bench encoder [--json PATH] [--batch B] [--embed-batch E] [--reps R] [--tiny]
+
+Both figures time the jit-compiled program on synthetic clouds (the cost does not depend on
+the coordinates: FPS, ball query and the MLPs have fixed shapes): one compiling call, one
+warm-up call, then the median of ``reps`` timed calls, each ending in
+``block_until_ready``. Training is ``train.train_encoder.make_train_step`` (forward and
+backward of both clouds of each pair, Adam update); embedding is
+``cavr_jax.pointnet2.encode_batch``.
+"""
+
+from __future__ import annotations
+
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cavr_jax.pointnet2 import (
+    EncoderConfig,
+    SetAbstractionConfig,
+    encode_batch,
+    init_encoder,
+    param_count,
+)
+from train.cli_args import Parser, UsageError, int_at_least
+from train.run_files import write_json
+from train.train_encoder import DEFAULT_BATCH, make_optimizer, make_train_step
+
+TINY = EncoderConfig(
+    num_points=32,
+    sa1=SetAbstractionConfig(8, 0.5, 4, (8, 8)),
+    sa2=SetAbstractionConfig(4, 1.0, 4, (8,)),
+    global_widths=(16,),
+    head_widths=(16,),
+    embed_dim=8,
+)
+
+
+def _clouds(rng: np.random.Generator, n: int, num_points: int) -> tuple[jax.Array, jax.Array]:
+    """n random clouds of ~0.1 m with 20% of the points invalid."""
+    points = (0.1 * rng.normal(size=(n, num_points, 3))).astype(np.float32)
+    valid = rng.uniform(size=(n, num_points)) >= 0.2
+    return jnp.asarray(points), jnp.asarray(valid)
+
+
+def _time(fn, reps: int) -> tuple[float, float]:
+    """(compile + first call seconds, median seconds of ``reps`` calls after a warm-up)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times)
+
+
+def _peak_device_bytes() -> int | None:
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001 - backends without memory statistics
+        return None
+    return None if not stats else stats.get("peak_bytes_in_use")
+
+
+def run(batch: int = DEFAULT_BATCH, embed_batch: int = 256, reps: int = 5,
+        config: EncoderConfig | None = None, seed: int = 0) -> dict:
+    """Times one training step and one embedding batch; returns the result record.
+
+    Args:
+      batch: pairs per training step; embed_batch: clouds per ``encode_batch`` call.
+      reps: timed repetitions (median); config: the network (default EncoderConfig()).
+      seed: seeds the parameters and the synthetic clouds.
+    """
+    config = config or EncoderConfig()
+    rng = np.random.default_rng(seed)
+    params = init_encoder(config, seed)
+    optimizer = make_optimizer()
+    step = make_train_step(config, optimizer)
+    pa, va = _clouds(rng, batch, config.num_points)
+    pb, vb = _clouds(rng, batch, config.num_points)
+    label = jnp.asarray(np.arange(batch) % 2, jnp.int32)
+    state = {"params": params, "opt": optimizer.init(params)}
+
+    def train_once():
+        state["params"], state["opt"], loss = step(
+            state["params"], state["opt"], (pa, va, pb, vb, label))
+        return loss
+
+    train_first, train_median = _time(train_once, reps)
+    points, valid = _clouds(rng, embed_batch, config.num_points)
+    embed_first, embed_median = _time(
+        lambda: encode_batch(state["params"], config, points, valid), reps)
+    dev = jax.devices()[0]
+    return {
+        "device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
+        "batch": batch, "embed_batch": embed_batch, "reps": reps,
+        "num_points": config.num_points, "params": param_count(config),
+        "train_pairs_per_s": batch / train_median, "train_step_s": train_median,
+        "train_compile_s": train_first,
+        "embed_clouds_per_s": embed_batch / embed_median, "embed_batch_s": embed_median,
+        "embed_compile_s": embed_first,
+        "peak_device_bytes": _peak_device_bytes(),
+        "host_peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``cavr bench encoder``: prints the figures, optionally writes JSON; 2 on a bad value."""
+    parser = Parser(prog="cavr bench encoder", description=__doc__.splitlines()[0])
+    parser.add_argument("--json", default=None, help="write the record to this path")
+    parser.add_argument("--batch", type=int_at_least("--batch", 1), default=DEFAULT_BATCH,
+                        help=f"pairs per training step (default {DEFAULT_BATCH})")
+    parser.add_argument("--embed-batch", type=int_at_least("--embed-batch", 1), default=256,
+                        help="clouds per embedding call (default 256)")
+    parser.add_argument("--reps", type=int_at_least("--reps", 1), default=5)
+    parser.add_argument("--tiny", action="store_true", help="a tiny network (smoke test)")
+    try:
+        args = parser.parse_args(argv)
+        if args.json is not None and Path(args.json).is_dir():
+            raise UsageError(f"--json {args.json} is a folder, not a file path.")
+    except UsageError as err:
+        print(f"cavr bench encoder: {err}", file=sys.stderr)
+        return 2
+    except SystemExit as done:  # --help
+        return int(done.code or 0)
+    record = run(args.batch, args.embed_batch, args.reps, TINY if args.tiny else None)
+    print(f"device {record['device']}, {record['params']} parameters, "
+          f"{record['num_points']} points per cloud")
+    print(f"training: {record['train_pairs_per_s']:.1f} pairs/s (batch {args.batch}, "
+          f"median {record['train_step_s'] * 1e3:.1f} ms/step)")
+    print(f"embedding: {record['embed_clouds_per_s']:.1f} clouds/s (batch {args.embed_batch})")
+    if args.json is not None:
+        write_json(Path(args.json), record)
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
