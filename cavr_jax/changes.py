@@ -209,9 +209,7 @@ def insert_points(
         # A new voxel (an empty entry ends its probe chain) with the buffer already full.
         full_drop = at_empty & (count >= c)
         claim_mask = at_empty & ~full_drop
-        claim = jnp.full((t,), n, jnp.int32).at[jnp.where(claim_mask, pos, t)].min(
-            idx, mode="drop"
-        )
+        claim = jnp.full((t,), n, jnp.int32).at[jnp.where(claim_mask, pos, t)].min(idx, mode="drop")
         champ = claim[pos]
         winner = claim_mask & (champ == idx)
         slot = count + jnp.cumsum(winner.astype(jnp.int32)) - 1
@@ -362,13 +360,12 @@ def scan_diff_cloud(
     intr: geometry.Intrinsics,
     change_threshold: Array | float,
     cfg: DiffCloudConfig,
-    feat_cfg: features_lib.FeatureConfig = features_lib.FeatureConfig(),
+    feat_cfg: features_lib.FeatureConfig = features_lib.DEFAULT_FEATURES,
     feat_params=None,
 ) -> DiffCloud:
     """Folds T frame pairs into the diff-cloud with ``lax.scan``, features computed per step.
 
-    Only RGB is stacked (5 bytes per pixel with depth); each step computes the two frames'
-    features, so no (T, H, W, F) array exists.
+    Only RGB is stacked; each step computes its two frames' features (no (T, H, W, F) array).
 
     Args:
       cloud: the room's diff-cloud.
@@ -395,9 +392,7 @@ def scan_diff_cloud(
         wd, wrgb, wp, ud, urgb, up, ok = frame
         wf = features_lib.pixel_features(wrgb, feat_cfg, feat_params)
         uf = features_lib.pixel_features(urgb, feat_cfg, feat_params)
-        carry = update_diff_cloud(
-            carry, wd, wf, wp, ud, uf, up, ok, intr, change_threshold, cfg
-        )
+        carry = update_diff_cloud(carry, wd, wf, wp, ud, uf, up, ok, intr, change_threshold, cfg)
         return carry, None
 
     frames = (walk_depth, walk_rgb, walk_pose, unsh_depth, unsh_rgb, unsh_pose, aligned)

@@ -48,7 +48,7 @@ class EntityConfig:
     """
 
     max_entities: int = 16
-    encoder: pointnet2.EncoderConfig = pointnet2.EncoderConfig()
+    encoder: pointnet2.EncoderConfig = dataclasses.field(default_factory=pointnet2.EncoderConfig)
     use_encoder: bool = True
 
     def __post_init__(self):
@@ -102,6 +102,8 @@ def extract_entities(
     Returns:
       :class:`Entities`.
     """
+    if cfg.use_encoder and encoder_params is None:
+        raise ValueError("use_encoder=True needs encoder_params (init_encoder/load_encoder).")
     k = cfg.max_entities
     xyz = xyz.astype(jnp.float32)
     feat = feat.astype(jnp.float32)
@@ -111,8 +113,6 @@ def extract_entities(
     ok = stats.valid
     enc = cfg.encoder
     if cfg.use_encoder:
-        if encoder_params is None:
-            raise ValueError("use_encoder=True needs encoder_params (init_encoder/load_encoder).")
         masks = labels[None, :] == jnp.arange(k, dtype=jnp.int32)[:, None]  # (K, C)
         pts, pts_valid = jax.vmap(lambda m: pointnet2.resample_points(xyz, m, enc.num_points))(
             masks

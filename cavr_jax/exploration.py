@@ -303,10 +303,14 @@ def _perceive(state: AgentState, obs: dict, cfg: ExploreConfig):
 
 
 def _reach_from(free, pos, heading, cfg):
-    """(Lx, Ly, 4) path length from the current pose (reversed graph: headings + 2)."""
+    """(Lx, Ly, 4) path length from the current pose (reversed graph: headings + 2).
+
+    The reversed graph lets a path *start* in a blocked cell, so blocked end cells are masked.
+    """
     free2 = free.at[pos[0], pos[1]].set(True)
     goal = jnp.zeros(free.shape + (4,), jnp.bool_).at[pos[0], pos[1], (heading + 2) % 4].set(True)
-    return jnp.roll(distance_to_goals(free2, goal, cfg.num_iters), 2, axis=-1)
+    d = jnp.roll(distance_to_goals(free2, goal, cfg.num_iters), 2, axis=-1)
+    return jnp.where(free2[..., None], d, UNREACHABLE)
 
 
 def _nav_action(free, goal_mask, pos, heading, cfg):

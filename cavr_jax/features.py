@@ -22,16 +22,18 @@ Every function works on one frame; batch with ``jax.vmap``.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
 from jax import Array, lax
 
 __all__ = [
+    "DEFAULT_FEATURES",
     "FeatureConfig",
-    "batch_pixel_features",
     "FeatureExtractor",
+    "batch_pixel_features",
     "feature_dim",
     "hsv_histogram",
     "pixel_features",
@@ -76,6 +78,9 @@ class FeatureConfig:
         return feature_dim(self)
 
 
+DEFAULT_FEATURES = FeatureConfig()
+
+
 class FeatureExtractor(Protocol):
     """What an extractor implements: one RGB frame to per-pixel features."""
 
@@ -111,7 +116,7 @@ def feature_dim(cfg: FeatureConfig) -> int:
     return int(_lookup(cfg.kind)[1](cfg))
 
 
-def pixel_features(rgb: Array, cfg: FeatureConfig = FeatureConfig(), params: Any = None) -> Array:
+def pixel_features(rgb: Array, cfg: FeatureConfig = DEFAULT_FEATURES, params: Any = None) -> Array:
     """Per-pixel visual features of one frame.
 
     Args:
@@ -209,7 +214,7 @@ register_extractor(
 
 
 def batch_pixel_features(
-    rgb: Array, cfg: FeatureConfig = FeatureConfig(), params: Any = None
+    rgb: Array, cfg: FeatureConfig = DEFAULT_FEATURES, params: Any = None
 ) -> Array:
     """:func:`pixel_features` over a leading batch axis, rgb (B, H, W, 3) -> (B, H, W, F)."""
     return jax.vmap(lambda x: pixel_features(x, cfg, params))(rgb)

@@ -62,9 +62,35 @@ def _seed_seq(seed, family, split, *idx):
                                    *map(int, idx)])
 
 
+PHYSICS = ("c", "mjx")
+MJX_SETTLE_STEPS = 300  # 1.5 s at the template's 5 ms timestep
+
+
+def _mjx_settle(family, f, rects, qposes):
+    """Settles configurations of one scene in one batched `mjx.step` program."""
+    import jax.numpy as jnp
+
+    from envs import mjx_model, physics
+
+    n = len(qposes)
+    pad = -(-n // 16) * 16  # a few batch shapes only, so few compilations
+    q = np.stack(list(qposes) + [qposes[0]] * (pad - n)).astype(np.float32)
+    dev = mjx_model.device_fields(f)
+    fields = {k: jnp.broadcast_to(v, (pad,) + v.shape) for k, v in dev.items()}
+    fields["room_rects"] = jnp.broadcast_to(jnp.asarray(rects, jnp.float32), (pad,) + rects.shape)
+    active = jnp.broadcast_to(jnp.asarray(f["obj_valid"].astype(bool)), (pad, len(f["obj_valid"])))
+    out, ok, _ = physics.batched_settle(family, MJX_SETTLE_STEPS)(fields, jnp.asarray(q), active)
+    return np.asarray(out, np.float64)[:n], np.asarray(ok)[:n]
+
+
 def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int,
-                            episode_indices: list[int]):
-    """One scene and the requested episodes of it (host numpy; deterministic)."""
+                            episode_indices: list[int], physics: str = "c"):
+    """One scene and the requested episodes of it (deterministic).
+
+    With `physics="mjx"` the goal and every start configuration are settled (and validated)
+    by batched `mjx.step`, one program for all of a scene's episodes; invalid ones are
+    redrawn. With "c" (the default) MuJoCo's C `mj_step` settles them one by one.
+    """
     for attempt in range(20):
         rng = np.random.default_rng(_seed_seq(seed, family, split, scene_index, attempt))
         scene = generate_scene(rng, family)
@@ -72,21 +98,39 @@ def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int
         st = SceneTasks(scene, f)
         if not st.goal_valid:
             continue
-        tasks = []
-        for i in episode_indices:
-            t = st.draw(np.random.default_rng(_seed_seq(seed, family, split, scene_index,
-                                                        attempt, 1_000 + i)), i)
-            if t is None:
+        rects = np.full((MAX_RECTS, 4), np.nan)
+        rects[:len(scene.plan.rects)] = scene.plan.rects
+        if physics == "mjx":
+            q, ok = _mjx_settle(family, f, rects, [f["qpos"]])
+            if not ok[0]:
+                continue
+            st.goal_qpos = q[0]
+        tasks = {}
+        pending = list(episode_indices)
+        for round_ in range(4):
+            for i in pending:
+                t = st.draw(np.random.default_rng(_seed_seq(seed, family, split, scene_index,
+                                                            attempt, 1_000 + i, round_)), i)
+                if t is not None:
+                    tasks[i] = t
+            pending = [i for i in pending if i not in tasks]
+            if physics == "mjx" and tasks:
+                todo = [i for i in episode_indices if i in tasks and not tasks[i].mjx]
+                q, ok = _mjx_settle(family, f, rects, [tasks[i].start_qpos for i in todo])
+                for i, qi, oki in zip(todo, q, ok):
+                    if oki:
+                        tasks[i].start_qpos, tasks[i].mjx = qi, True
+                    else:
+                        del tasks[i]
+                        pending.append(i)
+            if not pending:
                 break
-            tasks.append(t)
         if len(tasks) == len(episode_indices):
             sc = {k: f[k] for k in SCENE_KEYS if k in f}
             sc["goal_qpos"] = st.goal_qpos
             sc["scene_seed"] = np.array([scene_index, attempt])
-            rects = np.full((MAX_RECTS, 4), np.nan)
-            rects[:len(scene.plan.rects)] = scene.plan.rects
             sc["room_rects"] = rects
-            return sc, tasks
+            return sc, [tasks[i] for i in episode_indices]
     raise RuntimeError(f"scene {scene_index} of {family}/{split} failed 20 attempts")
 
 
@@ -95,14 +139,19 @@ def _work(args):
 
 
 def generate(family: str, split: str, episodes: int | None = None, seed: int = 0,
-             workers: int | None = None, progress=None) -> tuple[dict, dict]:
+             workers: int | None = None, progress=None, physics: str = "c"
+             ) -> tuple[dict, dict]:
     """Generates the first `episodes` episodes of a split. Returns (arrays, manifest)."""
     n = check_request(family, split, episodes)
+    if physics not in PHYSICS:
+        raise DatasetError(f"Unknown physics '{physics}'; known: {', '.join(PHYSICS)}.")
     per = EPISODES_PER_SCENE[family]
     jobs = []
     for s in range((n + per - 1) // per):
-        jobs.append((family, split, seed, s, list(range(min(per, n - s * per)))))
+        jobs.append((family, split, seed, s, list(range(min(per, n - s * per))), physics))
     workers = workers or (min(os.cpu_count() or 1, len(jobs)) if len(jobs) >= 4 else 1)
+    if physics == "mjx":
+        workers = 1  # one process owns the accelerator; the batch is the parallelism
     if workers > 1:
         ctx = multiprocessing.get_context("spawn")
         with cf.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
@@ -134,7 +183,7 @@ def generate(family: str, split: str, episodes: int | None = None, seed: int = 0
             arrays[k] = v.astype(np.float32)
     manifest = {
         "generator_version": GENERATOR_VERSION, "family": family, "split": split,
-        "seed": int(seed), "num_episodes": int(n), "num_scenes": len(jobs),
+        "seed": int(seed), "num_episodes": int(n), "num_scenes": len(jobs), "physics": physics,
         "template_sha256": hashlib.sha256(tp.template_xml(family).encode()).hexdigest(),
     }
     return arrays, manifest

@@ -32,7 +32,7 @@ def _index(family: str):
     obj_v = obj_v[:, None] + np.arange(6)  # (N, 6)
     open_q = lay.openable_qpos
     open_v = np.array([m.jnt_dofadr[np.flatnonzero(m.jnt_qposadr == a)[0]] for a in open_q])
-    return lay, jnp.asarray(obj_q), jnp.asarray(obj_v), jnp.asarray(open_q), jnp.asarray(open_v)
+    return lay, obj_q, obj_v, np.asarray(open_q), open_v  # numpy: safe to cache across traces
 
 
 def hold_masks(family: str, obj_active: jax.Array):

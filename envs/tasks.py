@@ -59,6 +59,7 @@ class Task:
     explore_budget: int
     nav_budget: int
     redraws: int
+    mjx: bool = False  # settled by batched mjx.step (generator option)
 
 
 @functools.lru_cache(maxsize=None)

@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--workers", type=_nonneg_int("--workers"), default=None,
                    help="processes (default: all cores for large splits)")
+    g.add_argument("--physics", default="c", help="settling engine: c (MuJoCo's mj_step per "
+                   "configuration, default) or mjx (batched mjx.step, one program per scene)")
 
     s = sub.add_parser("dataset-stats", help="task-distribution statistics of a split")
     _add_dataset_args(s, episodes_default=None)

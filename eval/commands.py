@@ -14,8 +14,11 @@ def generate(args) -> int:
     ds.check_request(args.dataset, args.split, args.episodes)
     check_writable(args.out)
     t0 = time.perf_counter()
+    if args.physics not in ds.PHYSICS:
+        raise ds.DatasetError(f"Unknown physics '{args.physics}'; known: "
+                              f"{', '.join(ds.PHYSICS)}.")
     arrays, manifest = generate_with_progress(args.dataset, args.split, args.episodes, args.seed,
-                                              workers=args.workers)
+                                              workers=args.workers, physics=args.physics)
     ds.write(args.out, arrays, manifest)
     print(f"wrote {manifest['num_episodes']} {args.dataset}/{args.split} episodes to {args.out} "
           f"in {time.perf_counter() - t0:.1f} s")

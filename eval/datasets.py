@@ -22,10 +22,11 @@ def check_writable(folder: str) -> None:
     os.remove(probe)
 
 
-def generate_with_progress(family, split, episodes, seed, workers=None):
+def generate_with_progress(family, split, episodes, seed, workers=None, physics="c"):
     n = ds.check_request(family, split, episodes)
     with tqdm(total=n, desc=f"generate {family}/{split}", unit="ep", leave=False) as bar:
-        return ds.generate(family, split, episodes, seed, workers=workers, progress=bar.update)
+        return ds.generate(family, split, episodes, seed, workers=workers, progress=bar.update,
+                           physics=physics)
 
 
 def get_dataset(family, split, episodes, seed, data=None):

@@ -65,7 +65,12 @@ def ref_masks(wd, wp, ud, up, thr, floor, max_range=20.0):
     ux = up[:3] + ud[..., None].astype(np.float64) * np_rays(up)
     ok = (wd > 0) & (wd < max_range) & (ud > 0) & (ud < max_range)
     diff, thr = ud - wd, np.float32(thr)
-    return ok & (diff > thr) & (wx[..., 2] >= floor), ok & (-diff > thr) & (ux[..., 2] >= floor), wx, ux
+    return (
+        ok & (diff > thr) & (wx[..., 2] >= floor),
+        ok & (-diff > thr) & (ux[..., 2] >= floor),
+        wx,
+        ux,
+    )
 
 
 def _keys(xyz, voxel):
@@ -117,6 +122,7 @@ def assert_same(part, ref):
 
 # ---------------------------------------------------------------- jitted functions
 _INSERT = jax.jit(insert_points, static_argnums=(4, 5))
+_PF = jax.jit(pixel_features, static_argnums=1)
 _MASKS = jax.jit(change_masks, static_argnums=4)
 _UPDATE = jax.jit(update_diff_cloud, static_argnums=(8, 10))
 
@@ -196,8 +202,8 @@ def test_probe_overflow_is_counted_never_silent(rng):
 def _scene_frames():
     wd, wrgb = render(POSE, [BOX_A])  # goal: box A present
     ud, urgb = render(POSE, [BOX_B])  # shuffled: A gone, B added
-    wf = np.asarray(pixel_features(jnp.asarray(wrgb), FCFG))
-    uf = np.asarray(pixel_features(jnp.asarray(urgb), FCFG))
+    wf = np.asarray(_PF(jnp.asarray(wrgb), FCFG))
+    uf = np.asarray(_PF(jnp.asarray(urgb), FCFG))
     return wd, wf, ud, uf
 
 
@@ -226,8 +232,7 @@ def test_scene_moved_and_protruding_parts():
     assert _inside(mv, BOX_A).all() and _inside(pr, BOX_B).all()  # walk pts on A, unsh on B
     assert (mv[:, 2] >= CFG.floor_margin).all() and (pr[:, 2] >= CFG.floor_margin).all()
     # The features are those of the pixels the points came from (red A, blue B).
-    red, blue = (np.asarray(pixel_features(jnp.asarray(render(POSE, [b])[1]), FCFG))
-                 for b in (BOX_A, BOX_B))
+    red, blue = (np.asarray(_PF(jnp.asarray(render(POSE, [b])[1]), FCFG)) for b in (BOX_A, BOX_B))
     red, blue = red[np.asarray(m)].mean(0), blue[np.asarray(p)].mean(0)
     fm = np.asarray(cloud.moved.feat)[np.asarray(cloud.moved.valid)].mean(0)
     fp = np.asarray(cloud.protruding.feat)[np.asarray(cloud.protruding.valid)].mean(0)
@@ -251,7 +256,7 @@ def test_threshold_sweep_in_one_vmapped_call():
         ref_m.insert(wx.reshape(-1, 3), wf.reshape(-1, CFG.feat_dim), m.ravel())
         ref_p = RefPart(CFG.capacity, CFG.voxel_size)
         ref_p.insert(ux.reshape(-1, 3), uf.reshape(-1, CFG.feat_dim), p.ravel())
-        room = jax.tree.map(lambda a: a[i], sweep)
+        room = jax.tree.map(lambda a, i=i: a[i], sweep)
         assert_same(room.moved, ref_m)
         assert_same(room.protruding, ref_p)
         counts.append(int(room.moved.count) + int(room.protruding.count))
@@ -275,26 +280,26 @@ def test_scan_and_room_vmap_equal_sequential_updates():
     wd, wrgb, ud, urgb = (np.stack([f[i] for f in frames]) for i in range(4))
     aligned = np.array([True, True, False])
     cfg = DiffCloudConfig(capacity=40, feat_dim=FCFG.dim)  # overflows: counted in both paths
-    scan = jax.jit(changes.scan_diff_cloud, static_argnums=(8, 10, 11))
-    args = (wd, wrgb, poses, ud, urgb, poses, aligned, INTR, 0.1, cfg, FCFG)
-    got = scan(changes.empty_diff_cloud(cfg), *args)
+    args = (wd, wrgb, poses, ud, urgb, poses, aligned)
     seq = changes.empty_diff_cloud(cfg)
     for t in range(3):
-        wf, uf = pixel_features(wrgb[t], FCFG), pixel_features(urgb[t], FCFG)
+        wf, uf = _PF(wrgb[t], FCFG), _PF(urgb[t], FCFG)
         seq = _UPDATE(seq, wd[t], wf, poses[t], ud[t], uf, poses[t], aligned[t], INTR, 0.1, cfg)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), got, seq)
-    assert int(got.moved.overflow) + int(got.protruding.overflow) > 0
-    # Two rooms at once: room 1 sees swapped phases (A added, B removed).
-    rooms = jax.jit(
-        jax.vmap(lambda c, *a: changes.scan_diff_cloud(c, *a, INTR, 0.1, cfg, FCFG))
-    )
+    assert int(seq.moved.overflow) + int(seq.protruding.overflow) > 0
+    # Two rooms in one vmapped scan: room 1 sees swapped phases (A added, B removed).
+    rooms = jax.jit(jax.vmap(lambda c, *a: changes.scan_diff_cloud(c, *a, INTR, 0.1, cfg, FCFG)))
     swapped = (ud, urgb, poses, wd, wrgb, poses, aligned)
     batch = rooms(
         jax.tree.map(lambda a: jnp.stack([a, a]), changes.empty_diff_cloud(cfg)),
-        *(np.stack([x, y]) for x, y in zip(args[:7], swapped)),
+        *(np.stack([x, y]) for x, y in zip(args, swapped)),
     )
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a[0], b, atol=1e-6), batch, got)
-    assert int(batch.moved.count[1]) > 0 and int(batch.protruding.count[1]) > 0
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a[0], b, atol=1e-6), batch, seq)
+    room1 = jax.tree.map(lambda a: a[1], batch)  # swapped phases swap the parts
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6),
+        (room1.moved, room1.protruding),
+        (seq.protruding, seq.moved),
+    )
 
 
 def test_memory_formula_and_config():
@@ -304,6 +309,4 @@ def test_memory_formula_and_config():
     with pytest.raises(ValueError):
         DiffCloudConfig(capacity=0)
     with pytest.raises(ValueError):
-        changes.scan_diff_cloud(
-            state, *([None] * 7), INTR, 0.1, DiffCloudConfig(feat_dim=5), FCFG
-        )
+        changes.scan_diff_cloud(state, *([None] * 7), INTR, 0.1, DiffCloudConfig(feat_dim=5), FCFG)

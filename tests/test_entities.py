@@ -15,7 +15,7 @@ from cavr_jax.geometry import Intrinsics
 from cavr_jax.pointnet2 import (
     EncoderConfig,
     SetAbstractionConfig,
-    encode,
+    encode_batch,
     init_encoder,
     resample_points,
 )
@@ -37,9 +37,15 @@ FCFG = FeatureConfig()
 RED, BLUE, GREEN = (200, 30, 30), (40, 60, 210), (30, 190, 40)
 
 
+_PF = jax.jit(pixel_features, static_argnums=1)
+_COLOUR_FEAT = {}
+
+
 def _colour_feat(colour):
-    img = np.broadcast_to(np.asarray(colour, np.uint8), (5, 5, 3))
-    return np.asarray(pixel_features(jnp.asarray(img), FCFG))[2, 2]
+    if colour not in _COLOUR_FEAT:
+        img = np.broadcast_to(np.asarray(colour, np.uint8), (5, 5, 3))
+        _COLOUR_FEAT[colour] = np.asarray(_PF(jnp.asarray(img), FCFG))[2, 2]
+    return _COLOUR_FEAT[colour]
 
 
 def blobs(rng, centres, colours, per=30, spread=0.05, capacity=C):
@@ -74,16 +80,16 @@ def test_entity_stats_match_reference(rng):
     np.testing.assert_array_equal(np.asarray(ent.labels), labels)
     n_clusters = labels.max() + 1
     assert n_clusters == 5 and int(ent.dropped) == n_clusters - 4 and np.asarray(ent.valid).all()
+    masks = labels[None, :] == np.arange(4)[:, None]
+    pts, pv = jax.vmap(lambda m: resample_points(jnp.asarray(xyz), m, TINY.num_points))(masks)
+    geo = np.asarray(encode_batch(PARAMS, TINY, pts, pv))
     for k in range(4):
-        sel = labels == k
-        assert int(ent.count[k]) == sel.sum()
+        sel = masks[k]
+        assert int(ent.count[k]) == sel.sum() and int(pv[k].sum()) == min(sel.sum(), 32)
         np.testing.assert_allclose(np.asarray(ent.centroid[k]), xyz[sel].mean(0), atol=1e-5)
         np.testing.assert_allclose(np.asarray(ent.vis[k]), feat[sel].mean(0), atol=1e-5)
-        pts, pv = resample_points(jnp.asarray(xyz), jnp.asarray(sel), TINY.num_points)
-        assert int(pv.sum()) == min(sel.sum(), TINY.num_points)
-        np.testing.assert_allclose(np.asarray(ent.geo[k]), np.asarray(encode(PARAMS, TINY, pts, pv)),
-                                   atol=1e-5)
-        np.testing.assert_allclose(np.linalg.norm(np.asarray(ent.geo[k])), 1.0, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(ent.geo[k]), geo[k], atol=1e-5)
+        np.testing.assert_allclose(np.linalg.norm(geo[k]), 1.0, atol=1e-5)
     no_enc = _EXTRACT(xyz, feat, valid, 0.15, 4, EntityConfig(4, TINY, use_encoder=False), None)
     assert not np.asarray(no_enc.geo).any() and no_enc.geo.shape == (4, TINY.embed_dim)
     np.testing.assert_array_equal(np.asarray(no_enc.vis), np.asarray(ent.vis))
@@ -93,8 +99,11 @@ def test_entity_stats_match_reference(rng):
 def test_degenerate_parts(case, rng):
     xyz = rng.uniform(-3, 3, (C, 3)).astype(np.float32)
     feat = rng.uniform(0, 1, (C, FCFG.dim)).astype(np.float32)
-    valid = {"empty": np.zeros(C, bool), "noise": np.arange(C) < 40,
-             "single_point": np.arange(C) < 1}[case]
+    valid = {
+        "empty": np.zeros(C, bool),
+        "noise": np.arange(C) < 40,
+        "single_point": np.arange(C) < 1,
+    }[case]
     ent = _EXTRACT(xyz, feat, valid, 0.05, 3, ECFG, PARAMS)
     assert_finite(ent)
     assert not np.asarray(ent.valid).any() and int(ent.dropped) == 0
@@ -121,19 +130,29 @@ def test_visual_matching_and_min_weight(rng):
     for method in ("hungarian", "sinkhorn", "auction"):
         np.testing.assert_array_equal(np.asarray(_MATCH(moved, prot, "visual", method))[:2], [1, 0])
     green = _EXTRACT(*blobs(rng, [(0, 2, 0.5), (2, 2, 0.5)], [GREEN, RED]), 0.15, 4, ECFG, PARAMS)
-    np.testing.assert_array_equal(np.asarray(_MATCH(moved, green, "visual", "hungarian", 0.5)),
-                                  [1, -1, -1, -1])
+    np.testing.assert_array_equal(
+        np.asarray(_MATCH(moved, green, "visual", "hungarian", 0.5)), [1, -1, -1, -1]
+    )
 
 
 def test_eps_sweep_and_rooms_vmap(rng):
-    rooms = [blobs(rng, [(0, 0, 0.5), (0.5, 0, 0.5), (2, 0, 0)], [RED, BLUE, GREEN]),
-             blobs(rng, [(0, 0, 0.5)], [RED]),
-             (np.zeros((C, 3), np.float32), np.zeros((C, FCFG.dim), np.float32), np.zeros(C, bool))]
+    rooms = [
+        blobs(rng, [(0, 0, 0.5), (0.5, 0, 0.5), (2, 0, 0)], [RED, BLUE, GREEN]),
+        blobs(rng, [(0, 0, 0.5)], [RED]),
+        (np.zeros((C, 3), np.float32), np.zeros((C, FCFG.dim), np.float32), np.zeros(C, bool)),
+    ]
     xyz, feat, valid = (np.stack([r[i] for r in rooms]) for i in range(3))
     eps = np.asarray([0.005, 0.15, 0.8], np.float32)
     cfg = EntityConfig(4, TINY, use_encoder=False)
-    f = jax.jit(jax.vmap(jax.vmap(lambda x, v, m, e: extract_entities(x, v, m, e, 4, cfg),
-                                  in_axes=(None, None, None, 0)), in_axes=(0, 0, 0, None)))
+    f = jax.jit(
+        jax.vmap(
+            jax.vmap(
+                lambda x, v, m, e: extract_entities(x, v, m, e, 4, cfg),
+                in_axes=(None, None, None, 0),
+            ),
+            in_axes=(0, 0, 0, None),
+        )
+    )
     out = f(xyz, feat, valid, eps)
     for r in range(3):
         for e in range(3):
@@ -185,12 +204,21 @@ def test_two_objects_moved_end_to_end():
     ud, urgb = _render([_box(q_red, RED), _box(q_blue, BLUE)])
     cfg = changes.DiffCloudConfig(capacity=C, feat_dim=FCFG.dim)
     cloud = jax.jit(changes.scan_diff_cloud, static_argnums=(8, 10, 11))(
-        changes.empty_diff_cloud(cfg), wd[None], wrgb[None], POSE[None], ud[None], urgb[None],
-        POSE[None], np.array([True]), INTR, 0.1, cfg, FCFG,
+        changes.empty_diff_cloud(cfg),
+        wd[None],
+        wrgb[None],
+        POSE[None],
+        ud[None],
+        urgb[None],
+        POSE[None],
+        np.array([True]),
+        INTR,
+        0.1,
+        cfg,
+        FCFG,
     )
-    cloud_ent = jax.jit(entities.cloud_entities, static_argnums=3)
     assert int(cloud.moved.overflow) == int(cloud.protruding.overflow) == 0
-    moved, prot = cloud_ent(cloud, 0.2, 3, ECFG, PARAMS)
+    moved, prot = jax.jit(entities.cloud_entities, static_argnums=3)(cloud, 0.2, 3, ECFG, PARAMS)
     assert_finite((moved, prot))
     assert int(moved.valid.sum()) == 2 and int(prot.valid.sum()) == 2
     assert int(moved.dropped) == int(prot.dropped) == 0

@@ -43,3 +43,16 @@ def test_mjx_settle_agrees_with_c_and_flags_invalid_states(roomr_small):
     bad[1, lay.obj_qpos[i1]:lay.obj_qpos[i1] + 3] = [-50.0, -50.0, 0.5]
     _, ok_bad, _ = fn(fields, jnp.asarray(bad), active)
     assert not np.any(np.asarray(ok_bad))
+
+
+def test_generator_with_batched_mjx_physics(monkeypatch):
+    from eval.generation_check import lost_objects
+
+    monkeypatch.setattr(ds, "MJX_SETTLE_STEPS", 60)  # short settle keeps the test quick
+    a, m = ds.generate("roomr", "val", episodes=2, seed=3, workers=1, physics="mjx")
+    assert m["physics"] == "mjx"
+    lost = lost_objects(a, "roomr")
+    assert lost["below_floor"] == lost["outside_rooms"] == lost["non_finite"] == 0
+    c, _ = ds.generate("roomr", "val", episodes=2, seed=3, workers=1)
+    # same placements, settled by the other engine: equal to a few millimetres
+    assert np.abs(a["start_qpos"] - c["start_qpos"]).max() < 5e-3

@@ -25,7 +25,7 @@ from train.run_files import RunError
 
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 
-VIEWS = ViewConfig(num_points=32, grid=24)
+VIEWS = ViewConfig(num_points=32, grid=24, chunk=80)  # one compilation for all tests
 TINY = EncoderConfig(
     num_points=64,
     sa1=SetAbstractionConfig(16, 0.3, 8, (16, 16, 32)),
@@ -34,8 +34,8 @@ TINY = EncoderConfig(
     head_widths=(32,),
     embed_dim=32,
 )
-RUN = dict(pairs=1500, epochs=6, seed=0, batch_size=16, config=TINY, progress=False,
-           views=ViewConfig(num_points=64, grid=32), eval_every=3)
+RUN = {"pairs": 1500, "epochs": 6, "seed": 0, "batch_size": 16, "config": TINY,
+       "progress": False, "views": ViewConfig(num_points=64, grid=32), "eval_every": 3}
 
 
 def one_sentence(text):
@@ -82,7 +82,7 @@ def test_views_are_partial_not_full_surface():
     pool = InstancePool(np.array([2]), ball.size[None].astype(np.float32),
                         ball.pos[None].astype(np.float32), np.eye(3, dtype=np.float32)[None]
                         .repeat(4, 0)[None], ball.active[None], np.array([r], np.float32))
-    pts, val = render_views(pool, np.zeros(16, int), 0, 0, ViewConfig(num_points=128))
+    pts, val = render_views(pool, np.zeros(80, int), 0, 0, VIEWS)  # the fixture's shapes
     centroid = np.array([p[v].mean(0) for p, v in zip(pts, val)])
     # A full-surface sample is centred on the sphere; a depth camera sees one cap only.
     assert np.all(np.linalg.norm(centroid, axis=-1) > 0.3 * r)
@@ -90,24 +90,24 @@ def test_views_are_partial_not_full_surface():
     assert np.percentile(on_surface, 95) < 3 * np.sqrt(3) * 0.005
 
 
-def test_generation_is_seeded_and_chunking_free(split):
+def test_generation_is_seeded(split):
     again = make_split("train", 40, 3, VIEWS)
     for name in ("points_a", "valid_a", "points_b", "valid_b", "inst_a", "inst_b"):
         np.testing.assert_array_equal(getattr(again, name), getattr(split, name))
-    inst = np.concatenate([split.inst_a, split.inst_b])[:30]
-    full = render_views(split.pool, inst, 3, 0, VIEWS, chunk=512)
-    small = render_views(split.pool, inst, 3, 0, VIEWS, chunk=7)
-    np.testing.assert_array_equal(full[0], small[0])
     other = make_split("train", 40, 4, VIEWS)
     assert not np.allclose(other.pool.size, split.pool.size)
+    assert not np.allclose(other.points_a, split.points_a)
+    # The two views of a positive pair are independent renderings, not copies.
+    pos = split.label == 1
+    assert not np.allclose(split.points_a[pos], split.points_b[pos])
 
 
 def test_split_sizes_and_disjoint_cached_pools(tmp_path):
     assert split_sizes(77000) == (70000, 7000)
     path = tmp_path / "pairs.npz"
-    data = load_or_make_pairs(path, 60, 0, VIEWS)
+    data = load_or_make_pairs(path, 44, 0, VIEWS)  # 40 + 4 pairs
     train, test = data["train"], data["test"]
-    assert (len(train), len(test)) == split_sizes(60)
+    assert (len(train), len(test)) == split_sizes(44) == (40, 4)
     def rows(pool):
         return {tuple(np.round(np.concatenate([a, b]).ravel(), 6))
                 for a, b in zip(pool.size, pool.pos)}
@@ -115,7 +115,7 @@ def test_split_sizes_and_disjoint_cached_pools(tmp_path):
     assert not rows(train.pool) & rows(test.pool)  # no instance in both splits
     assert len(rows(test.pool)) == len(test.pool.family)
     stamp = path.stat().st_mtime_ns
-    cached = load_or_make_pairs(path, 60, 0, VIEWS)  # read back, not regenerated
+    cached = load_or_make_pairs(path, 44, 0, VIEWS)  # read back, not regenerated
     assert path.stat().st_mtime_ns == stamp
     np.testing.assert_array_equal(cached["test"].points_b, test.points_b)
     assert make_pool(30, 0, 1).size.shape == (30, 4, 3)
@@ -130,11 +130,12 @@ def test_metrics_match_reference_definitions():
     acc, thr = best_threshold(scores, labels)
     brute = max(np.mean((scores >= t) == labels) for t in np.append(scores, np.inf))
     assert acc == pytest.approx(brute) and accuracy_at(scores, labels, thr) == pytest.approx(acc)
-    metrics = pytest.importorskip("sklearn.metrics")
     rng = np.random.default_rng(0)
-    y = rng.integers(0, 2, 500)
-    s = np.round(rng.normal(size=500) + y, 1)  # ties
-    assert roc_auc(s, y) == pytest.approx(metrics.roc_auc_score(y, s))
+    y = rng.integers(0, 2, 300)
+    s = np.round(rng.normal(size=300) + y, 1)  # many ties
+    sp, sn = s[y == 1], s[y == 0]
+    brute = ((sp[:, None] > sn[None]).sum() + 0.5 * (sp[:, None] == sn[None]).sum())
+    assert roc_auc(s, y) == pytest.approx(brute / (sp.size * sn.size))
     assert np.isnan(roc_auc([0.1, 0.2], [1, 1]))
 
 

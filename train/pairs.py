@@ -8,8 +8,9 @@ from below). A pinhole grid of ``grid x grid`` rays from a camera 0.6-2.5 m away
 uniform, elevation -15..75 deg, looking at the object's centre, field of view fitted to the
 object's bounding sphere) is cast with ``envs.render.raycast``; the hits are brought to
 ``num_points`` by farthest point sampling from a random start (``resample_points``, as the
-agent resamples entities), then Gaussian noise (sigma 5 mm per coordinate) is added and 20%
-of the valid points are deleted (marked invalid). Points are in world coordinates (metres).
+agent resamples entities) over up to ``fps_candidates`` randomly chosen hits; then Gaussian
+noise (sigma 5 mm per coordinate) is added and 20% of the valid points are deleted (marked
+invalid). Points are in world coordinates (metres).
 
 A *pair* is two views with independent cameras, rotations, noise and deletions: of the same
 instance (label 1) or of two different instances (label 0), half of the negatives being
@@ -19,7 +20,10 @@ different-family negative when ``k % 4 == 3``.
 
 Each split draws its own instance pool (family ``i % NUM_FAMILIES`` for pool index ``i``)
 from its own seed, so train and test instances are disjoint. Everything is seeded: a view's
-PRNG key is ``fold_in(fold_in(PRNGKey(seed), split), view)``, independent of the chunking.
+PRNG key is ``fold_in(fold_in(PRNGKey(seed), split), view)`` and views are rendered in
+chunks of a fixed size (``ViewConfig.chunk``), so the same arguments give the same arrays
+on the same device (another chunk size draws the same random numbers but may round
+differently).
 """
 
 from __future__ import annotations
@@ -55,8 +59,10 @@ class ViewConfig:
       dist_range: camera distance from the object centre, metres.
       elev_range_deg: camera elevation above the object centre, degrees.
       fov_margin: half field of view covers this many bounding-sphere radii.
+      fps_candidates: FPS runs over this many randomly chosen hits (all when fewer).
       noise_sigma: Gaussian noise per coordinate, metres.
       delete_fraction: share of the valid points marked invalid.
+      chunk: views per compiled batch (the last one is padded); one compilation per config.
     """
 
     num_points: int = 256
@@ -64,8 +70,10 @@ class ViewConfig:
     dist_range: tuple[float, float] = (0.6, 2.5)
     elev_range_deg: tuple[float, float] = (-15.0, 75.0)
     fov_margin: float = 1.15
+    fps_candidates: int = 640
     noise_sigma: float = 0.005
     delete_fraction: float = 0.2
+    chunk: int = 512
 
 
 @dataclasses.dataclass
@@ -190,7 +198,13 @@ def render_view(key, size, pos, rot, active, radius, cfg: ViewConfig):
     t, _ = raycast(xpos, xmat, table, origin, dirs)
     hit = jnp.isfinite(t)
     cloud = origin + jnp.where(hit, t, 0.0)[:, None] * dirs
-    points, valid = resample_points(cloud, hit, cfg.num_points, k_fps)
+    # Farthest point sampling over a random subset of the hits (FPS over every ray costs
+    # about 3x more and gives nearly the same spread).
+    k_sub, k_fps = jax.random.split(k_fps)
+    n_cand = max(cfg.num_points, min(cfg.fps_candidates, cfg.grid * cfg.grid))
+    score, cand = jax.lax.top_k(jnp.where(hit, jax.random.uniform(k_sub, hit.shape), -1.0),
+                                n_cand)
+    points, valid = resample_points(cloud[cand], score >= 0, cfg.num_points, k_fps)
     points = points + cfg.noise_sigma * jax.random.normal(k_noise, points.shape)
     score = jnp.where(valid, jax.random.uniform(k_del, valid.shape), 2.0)
     rank = jnp.argsort(jnp.argsort(score))
@@ -206,8 +220,8 @@ def _render_chunk(base_key, view_index, cfg: ViewConfig, size, pos, rot, active,
 
 
 def render_views(pool: InstancePool, instance: np.ndarray, seed: int, split: int,
-                 cfg: ViewConfig, chunk: int = 512, progress=None) -> tuple[np.ndarray, ...]:
-    """Renders view ``v`` of instance ``instance[v]`` for all v, in fixed-size chunks.
+                 cfg: ViewConfig, progress=None) -> tuple[np.ndarray, ...]:
+    """Renders view ``v`` of instance ``instance[v]`` for all v, in chunks of ``cfg.chunk``.
 
     Returns:
       points (V, N, 3) float32 and valid (V, N) bool.
@@ -216,7 +230,7 @@ def render_views(pool: InstancePool, instance: np.ndarray, seed: int, split: int
     base = jax.random.fold_in(jax.random.PRNGKey(seed), split)
     points = np.zeros((n, cfg.num_points, 3), np.float32)
     valid = np.zeros((n, cfg.num_points), bool)
-    chunk = max(1, min(chunk, n))
+    chunk = cfg.chunk
     for start in range(0, n, chunk):
         idx = np.arange(start, start + chunk)
         inst = instance[np.minimum(idx, n - 1)]  # the last chunk is padded to a fixed shape
@@ -252,7 +266,8 @@ _POOL_FIELDS = tuple(f.name for f in dataclasses.fields(InstancePool))
 
 def _meta(pairs: int, seed: int, cfg: ViewConfig) -> np.ndarray:
     row = [FORMAT_VERSION, pairs, seed, cfg.num_points, cfg.grid, *cfg.dist_range,
-           *cfg.elev_range_deg, cfg.fov_margin, cfg.noise_sigma, cfg.delete_fraction]
+           *cfg.elev_range_deg, cfg.fov_margin, cfg.fps_candidates, cfg.noise_sigma,
+           cfg.delete_fraction, cfg.chunk]
     return np.array(row, np.float64)
 
 

@@ -154,7 +154,7 @@ def _check_resumable(out_dir: Path, run_config: dict) -> None:
                   if k != "epochs" and old.get(k) != run_config.get(k))
     if diff:
         raise RunError(f"{out_dir} holds a run with a different {diff[0]!r}; "
-                         "use a new --out folder or the same settings.")
+                       "use a new --out folder or the same settings.")
 
 
 def _json_float(x: float):
@@ -191,11 +191,11 @@ def train_and_evaluate(out_dir, pairs: int = 77000, epochs: int = DEFAULT_EPOCHS
     views = views or ViewConfig(num_points=config.num_points)
     if views.num_points != config.num_points:
         raise RunError(f"views.num_points {views.num_points} must equal the encoder's "
-                         f"num_points {config.num_points}.")
+                       f"num_points {config.num_points}.")
     run_config = _run_config(pairs, epochs, seed, batch_size, config, views, margin, eval_every)
     if batch_size > run_config["train_pairs"]:
         raise RunError(f"batch_size {batch_size} exceeds the {run_config['train_pairs']} "
-                         "training pairs.")
+                       "training pairs.")
     out_dir.mkdir(parents=True, exist_ok=True)
     _check_resumable(out_dir, run_config)
     write_json(out_dir / "config.json", run_config)
