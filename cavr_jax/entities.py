@@ -1,12 +1,14 @@
 """Entities of the diff-cloud and their matching (step 3 of the method, ARCHITECTURE.md).
 
 Each part of the diff-cloud (``changes.Part``) is clustered with DBSCAN (``eps`` and
-``min_samples`` traced); the first K clusters (static ``max_entities``, in DBSCAN's label order)
-become entities with a centroid, a point count, ``vis`` = the mean visual feature of their points
-and ``geo`` = the PointNet++ embedding of their points, resampled to the encoder's ``num_points``
-by farthest point sampling from a fixed start (``pointnet2.resample_points`` with no key).
-Clusters beyond K are counted in ``dropped``. With ``use_encoder=False`` ``geo`` is all zeros
-(``matching.cosine_matrix`` then gives 0, so ``both`` reduces to ``visual``).
+``min_samples`` traced); the K largest clusters (static ``max_entities``; largest first, ties in
+DBSCAN's label order) become entities with a centroid, a point count, ``vis`` = the mean visual
+feature of their points and ``geo`` = the PointNet++ embedding of their points, resampled to the
+encoder's ``num_points`` by farthest point sampling from a fixed start
+(``pointnet2.resample_points`` with no key). Smaller clusters beyond K are counted in ``dropped``
+(keeping the largest means stray little clusters cannot push an object out). With
+``use_encoder=False`` ``geo`` is all zeros (``matching.cosine_matrix`` then gives 0, so ``both``
+reduces to ``visual``).
 
 :func:`match_entities` pairs moved with protruding entities by maximum weight
 (``matching.matching_weights`` and ``matching.assign``): a matched pair is a rearrangement goal,
@@ -67,7 +69,7 @@ class Entities(NamedTuple):
       geo: (K, E) float32 unit PointNet++ embedding (zeros for empty slots or no encoder).
       valid: (K,) bool, slot holds an entity.
       dropped: () int32 clusters beyond K, left out for lack of capacity.
-      labels: (C,) int32 DBSCAN label of every buffer point (-1 noise / empty).
+      labels: (C,) int32 entity index of every buffer point (-1: noise, empty or dropped).
     """
 
     centroid: Array
@@ -77,6 +79,31 @@ class Entities(NamedTuple):
     valid: Array
     dropped: Array
     labels: Array
+
+
+def _largest_first(labels: Array, k: int) -> tuple[Array, Array]:
+    """Renumbers DBSCAN clusters by size, largest first (ties: lower label), keeping K.
+
+    Args:
+      labels: (C,) int32 DBSCAN labels, -1 noise.
+      k: static number kept.
+
+    Returns:
+      (C,) int32 entity index in [0, K) or -1 (noise or dropped), and () int32 clusters dropped.
+    """
+    n = labels.shape[0]
+    seg = jnp.where(labels >= 0, labels, n)
+    sizes = jax.ops.segment_sum(jnp.ones((n,), jnp.int32), seg, num_segments=n + 1)[:n]
+    top = jnp.argsort(-sizes, stable=True)[: min(k, n)]
+    kept = sizes[top] > 0
+    rank = (
+        jnp.full((n + 1,), -1, jnp.int32)
+        .at[jnp.where(kept, top, n)]
+        .set(jnp.arange(top.shape[0], dtype=jnp.int32), mode="drop")
+    )
+    rank = rank.at[n].set(-1)
+    n_clusters = jnp.sum(sizes > 0, dtype=jnp.int32)
+    return rank[seg], jnp.maximum(n_clusters - jnp.sum(kept, dtype=jnp.int32), 0)
 
 
 def extract_entities(
@@ -107,7 +134,7 @@ def extract_entities(
     k = cfg.max_entities
     xyz = xyz.astype(jnp.float32)
     feat = feat.astype(jnp.float32)
-    labels = clustering.dbscan(xyz, valid, eps, min_samples)
+    labels, dropped = _largest_first(clustering.dbscan(xyz, valid, eps, min_samples), k)
     stats = clustering.cluster_stats(jnp.concatenate([xyz, feat], axis=-1), labels, k)
     centroid, vis = stats.centroid[:, :3], stats.centroid[:, 3:]
     ok = stats.valid
@@ -127,7 +154,7 @@ def extract_entities(
         vis=jnp.where(ok[:, None], vis, 0.0),
         geo=geo.astype(jnp.float32),
         valid=ok,
-        dropped=stats.dropped,
+        dropped=dropped,
         labels=labels,
     )
 

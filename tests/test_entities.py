@@ -52,11 +52,13 @@ def blobs(rng, centres, colours, per=30, spread=0.05, capacity=C):
     """A part buffer with Gaussian blobs, each with its colour's feature plus noise."""
     xyz = np.zeros((capacity, 3), np.float32)
     feat = np.zeros((capacity, FCFG.dim), np.float32)
-    n = per * len(centres)
+    sizes = [per] * len(centres) if isinstance(per, int) else per
+    starts = np.concatenate([[0], np.cumsum(sizes)])
     for b, (c, col) in enumerate(zip(centres, colours)):
-        xyz[b * per : (b + 1) * per] = np.asarray(c) + rng.normal(0, spread, (per, 3))
-        feat[b * per : (b + 1) * per] = _colour_feat(col) + rng.uniform(0, 0.05, (per, FCFG.dim))
-    valid = np.arange(capacity) < n
+        sl, m = slice(starts[b], starts[b + 1]), sizes[b]
+        xyz[sl] = np.asarray(c) + rng.normal(0, spread, (m, 3))
+        feat[sl] = _colour_feat(col) + rng.uniform(0, 0.05, (m, FCFG.dim))
+    valid = np.arange(capacity) < starts[-1]
     return xyz, feat, valid
 
 
@@ -67,6 +69,16 @@ def sklearn_labels(xyz, valid, eps, ms):
     return out
 
 
+def largest_first(labels, k):
+    """Reference renumbering: clusters by size, largest first, ties by label; K kept."""
+    ids = [c for c in range(labels.max() + 1)]
+    order = sorted(ids, key=lambda c: (-(labels == c).sum(), c))[:k]
+    out = np.full_like(labels, -1)
+    for rank, c in enumerate(order):
+        out[labels == c] = rank
+    return out, len(ids) - len(order)
+
+
 def assert_finite(ent):
     for leaf in jax.tree.leaves(ent):
         assert np.all(np.isfinite(np.asarray(leaf)))
@@ -74,12 +86,17 @@ def assert_finite(ent):
 
 def test_entity_stats_match_reference(rng):
     centres = [(0, 0, 0.5), (1.0, 0, 0.5), (0, 1.0, 0.2), (1, 1, 1), (2, 2, 0.1)]
-    xyz, feat, valid = blobs(rng, centres, [RED, BLUE, GREEN, RED, BLUE])
+    # The first (lowest-label) blob is the smallest: it is the one dropped, not the last.
+    xyz, feat, valid = blobs(rng, centres, [RED, BLUE, GREEN, RED, BLUE], per=[12, 30, 20, 40, 25])
     ent = _EXTRACT(xyz, feat, valid, 0.15, 4, ECFG, PARAMS)
     labels = sklearn_labels(xyz, valid, 0.15, 4)
+    assert labels.max() + 1 == 5
+    labels, dropped = largest_first(labels, 4)
     np.testing.assert_array_equal(np.asarray(ent.labels), labels)
-    n_clusters = labels.max() + 1
-    assert n_clusters == 5 and int(ent.dropped) == n_clusters - 4 and np.asarray(ent.valid).all()
+    assert int(ent.dropped) == dropped == 1 and np.asarray(ent.valid).all()
+    assert not (np.asarray(ent.labels)[:12] >= 0).any()  # the small first blob
+    counts = np.asarray(ent.count)
+    assert (np.diff(counts) <= 0).all()
     masks = labels[None, :] == np.arange(4)[:, None]
     pts, pv = jax.vmap(lambda m: resample_points(jnp.asarray(xyz), m, TINY.num_points))(masks)
     geo = np.asarray(encode_batch(PARAMS, TINY, pts, pv))
@@ -156,9 +173,10 @@ def test_eps_sweep_and_rooms_vmap(rng):
     out = f(xyz, feat, valid, eps)
     for r in range(3):
         for e in range(3):
-            labels = sklearn_labels(xyz[r], valid[r], float(eps[e]), 4)
+            labels, dropped = largest_first(sklearn_labels(xyz[r], valid[r], float(eps[e]), 4), 4)
             np.testing.assert_array_equal(np.asarray(out.labels[r, e]), labels)
             assert int(out.valid[r, e].sum()) == min(labels.max() + 1, 4)
+            assert int(out.dropped[r, e]) == dropped
     assert [int(out.valid[0, e].sum()) for e in range(3)] == [0, 3, 2]
 
 

@@ -84,6 +84,15 @@ def cov(rooms):
     return jax.block_until_ready(run(room, pose[pick], keys, jnp.float32(1.5)))
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def block_stats(maps, depth):
+    """``X.block_stats`` over leading batch axes: (min m_o, floor, obstacle), each (..., Lx, Ly)."""
+    fn = lambda m: X.block_stats(m, CFG)  # noqa: E731
+    for _ in range(depth):
+        fn = jax.vmap(fn)
+    return fn(maps)
+
+
 def room_blocks(room, i):
     """(Lx, Ly) bool lattice blocks inside room i's floor."""
     w, d = float(room.boxes[i, 1, 0]), float(room.boxes[i, 3, 1])  # east wall x0, north y0
@@ -109,7 +118,7 @@ def test_fake_env_agrees_with_geometry():
     """Independently written ray model: back-projected wall hits lie on the wall plane."""
     room, _ = F.make_room(np.random.default_rng(0), size=(4.0, 3.0), n_furn=0, n_small=0)
     pose = jnp.asarray([2.0, 1.5, F.CAM_Z, 0.0, -math.pi / 6], jnp.float32)
-    depth, hid, _, _ = F.render(room, pose, HW)
+    depth, hid, _, _ = jax.jit(F.render, static_argnums=2)(room, pose, HW)
     pts = np.asarray(depth_to_world(depth, pose, CFG.intr))
     wall = np.asarray(hid) == 1  # east wall, x = 4
     assert wall.sum() > 20 and (np.asarray(hid) == -1).sum() > 20
@@ -128,12 +137,9 @@ def test_one_program_over_rooms_of_different_sizes_and_eps(rooms, car):
     seen = np.asarray(seen)
     assert (np.diff(seen, axis=-1) >= 0).all()  # maps only fill in
     assert (seen[..., -1] > 5 * seen[..., 0]).all()
-    free = np.asarray(ag.map.explored_free)
+    floor = np.asarray(block_stats(ag.map, 2)[1])
     for i in range(N_ROOMS):  # most of the room's floor got mapped
-        blk = X.block_stats(jax.tree.map(lambda x: x[1, i], ag.map), CFG)[1]
-        inside = room_blocks(room, i)
-        assert np.asarray(blk)[inside].mean() > 0.6
-    assert free.sum() > 0
+        assert floor[1, i][room_blocks(room, i)].mean() > 0.6
 
 
 def test_stops_when_nothing_above_eps(rooms, car):
@@ -146,8 +152,9 @@ def test_stops_when_nothing_above_eps(rooms, car):
     pending = jax.vmap(lambda s: X.pending_targets(s, X.default_params(3.0), CFG))(ag3)
     assert (np.asarray(pending) == 0).all()
     room, _ = rooms
+    m_o_all = np.asarray(block_stats(ag3.map, 1)[0])
     for i in range(N_ROOMS):  # seen room blocks are almost all within epsilon_d
-        m_o = np.asarray(X.block_stats(jax.tree.map(lambda x: x[i], ag3.map), CFG)[0])
+        m_o = m_o_all[i]
         inside = room_blocks(room, i) & np.isfinite(m_o)
         assert (m_o[inside] <= 3.0).mean() > 0.9
 
@@ -157,10 +164,10 @@ def test_smaller_eps_more_steps_lower_distance(rooms, car):
     room, _ = rooms
     steps = (np.asarray(acts) != A.DONE).sum(-1).mean(-1)  # per epsilon_d
     mean_mo = np.zeros((len(EPS), N_ROOMS))
+    m_o = np.asarray(block_stats(ag.map, 2)[0])
     for e in range(len(EPS)):
         for i in range(N_ROOMS):
-            m_o = X.block_stats(jax.tree.map(lambda x: x[e, i], ag.map), CFG)[0]
-            mean_mo[e, i] = np.minimum(np.asarray(m_o)[room_blocks(room, i)], 5.0).mean()
+            mean_mo[e, i] = np.minimum(m_o[e, i][room_blocks(room, i)], 5.0).mean()
     print("steps per eps", dict(zip(EPS, steps)), "mean m_o", dict(zip(EPS, mean_mo.mean(-1))))
     assert steps[0] >= steps[1] > steps[2]
     assert mean_mo.mean(-1)[0] < mean_mo.mean(-1)[1] < mean_mo.mean(-1)[2]
