@@ -302,6 +302,20 @@ def final_metric_states(cfg: EnvConfig, state: State) -> dict:
     return truth.metric_state(lay, state.task.fields, state.qpos, held=held)
 
 
+def settle_state(cfg: EnvConfig, state: State, steps: int = 300) -> State:
+    """Settles the objects put down without the snap (batched `mjx.step`; vmap over rooms).
+
+    The episode program calls this once at the end of the unshuffle stage; objects snapped
+    to their goal and objects never touched stay exactly where they are.
+    """
+    from envs import physics
+
+    st = _static(cfg.family)
+    active = state.placed & state.task.fields["obj_valid"]
+    q, ok, _ = physics.settle(cfg.family, st["mx"], state.task.fields, state.qpos, active, steps)
+    return state.replace(qpos=jnp.where(ok, q, state.qpos), placed=jnp.zeros_like(state.placed))
+
+
 def batched(cfg: EnvConfig):
     """(reset, step) jitted and vmapped over rooms."""
     r = jax.jit(jax.vmap(functools.partial(reset, cfg), in_axes=(0, 0)))

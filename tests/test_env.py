@@ -166,3 +166,31 @@ def test_one_trace_for_a_batch(roomr_small):
     assert step._cache_size() - before == 1
     assert not bool(a.obs["action_success"][1]) and bool(b.done[1])
     assert np.all(np.isfinite(np.asarray(b.obs["depth"])))
+
+
+def test_put_down_rests_on_the_surface_and_settles(roomr_small, fns):
+    arrays, _ = roomr_small
+    reset, step, observe = fns
+    lay = tp.template_model("roomr")[1]
+    adr = lay.obj_qpos[:, None] + np.arange(3)
+    far = [(r, i) for r in range(10) for i in np.flatnonzero(arrays["moved"][r])
+           if np.linalg.norm(arrays["start_qpos"][r][adr[i]]
+                             - arrays["goal_qpos"][arrays["scene_index"][r]][adr[i]]) > 1.0]
+    row, i = far[0]  # an object moved more than 1 m: putting it down where it is is no snap
+    s = reset(_task(arrays, row), E.UNSHUFFLE)
+    geom_obj = np.full(tp.template_model("roomr")[0].ngeom, -1)
+    for k, parts in enumerate(lay.obj_parts):
+        geom_obj[parts] = k
+    now, _ = truth.object_poses(lay, s.qpos)
+    v = _view_of(s, observe, np.asarray(now[i]), geom_obj, i)
+    p = observe(step(v, A.PICKUP, now[i]))
+    # put it back down where it was (no snap: far from the goal), on the same surface
+    bottom = now[i] - jnp.array([0.0, 0.0, s.task.fields["obj_half"][i, 2]])
+    d = step(p, A.DROP, bottom)
+    assert bool(d.obs["action_success"]) and bool(d.placed[i])
+    after, _ = truth.object_poses(lay, d.qpos)
+    np.testing.assert_allclose(np.asarray(after[i]), np.asarray(now[i]), atol=5e-3)
+    settled = jax.jit(functools.partial(E.settle_state, CFG, steps=100))(d)
+    final, _ = truth.object_poses(lay, settled.qpos)
+    np.testing.assert_allclose(np.asarray(final[i]), np.asarray(now[i]), atol=5e-3)
+    assert not bool(settled.placed.any())

@@ -110,3 +110,17 @@ def test_scene_fields_fill_the_template():
     assert f["open_valid"].sum() == len(s.openables)
     np.testing.assert_allclose(f["geom_size"][lay.obj_collision[0]], s.objects[0].half_extents)
     assert all(isinstance(v, np.ndarray) for v in f.values())  # plain dict of arrays
+
+
+def test_apartments_with_different_room_counts_share_one_trace():
+    a, _ = ds.generate("mrmir", "val", episodes=3, seed=0, workers=1)
+    counts = [(~np.isnan(r[:, 0])).sum() for r in a["room_rects"]]
+    rows = np.array([0, 1]) if counts[0] != counts[1] else np.array([0, 2])
+    fn = mjx_model.batched_kinematics("mrmir")
+    before = fn._cache_size()
+    for rr in (rows, rows[::-1]):
+        s = a["scene_index"][rr]
+        f = mjx_model.device_fields({k: a[k][s] for k in mjx_model.MODEL_FIELDS})
+        out = fn(f, a["start_qpos"][rr])
+        assert np.all(np.isfinite(np.asarray(out[0])))
+    assert fn._cache_size() - before == 1

@@ -114,4 +114,8 @@ def test_render_command_writes_checkable_files(tmp_path, roomr_small):
                           "--resolution", "0", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--resolution" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "eval.cli", "render", "--episode", "0",
+                          "--stage", "sideways", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "Unknown stage 'sideways'" in bad.stderr
     assert not os.path.exists(tmp_path / "x" / "depth.npy")
