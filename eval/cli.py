@@ -54,7 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default="runs/eval", help="run folder (default runs/eval)")
     e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
 
-    sub.add_parser("bench", help="benchmarks: cavr bench render --batch B --resolution R --json")
+    sub.add_parser("bench", help="benchmarks: cavr bench {render,step,encoder} ... --json F")
+    sub.add_parser("train-encoder", help="train the PointNet++ encoder: cavr train-encoder "
+                   "--out DIR [--pairs N] [--epochs E] [--seed S]")
     r = sub.add_parser("render", help="render one episode's start view and write what checks it")
     r.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
     r.add_argument("--split", default="val", help="train, val or test (default val)")
@@ -70,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train-encoder"]:
+        from train import train_encoder
+        return train_encoder.main(argv[1:])
+    if argv[:2] == ["bench", "encoder"]:
+        from train import bench_encoder
+        return bench_encoder.main(argv[2:])
     if argv[:1] == ["bench"]:
         from eval import bench
         try:
