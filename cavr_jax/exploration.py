@@ -1,49 +1,42 @@
 """Closer-aligned-retrace exploration, the coverage baseline, and the unshuffle retrace.
 
-Pure step functions for one room, ``step(state, obs, ...) -> (state, action_id)``; ``jax.vmap``
-them over rooms (and over ``ExploreParams`` for an ``epsilon_d`` sweep) and ``lax.scan`` them
-over a fixed number of steps. A room that emitted ``DONE`` idles under a mask.
+Pure one-room step functions ``(state, obs, ...) -> (state, action_id)``: vmap them over rooms
+(and over ``ExploreParams`` for an ``epsilon_d`` sweep), scan them over a fixed number of
+steps; a room that emitted ``DONE`` idles under a mask.
 
-Targets live on lattice *blocks* (``stride x stride`` map cells around each lattice cell):
-- block distance = min of ``m_o`` over its cells (sparse low-resolution frames leave holes in
-  a map cell grid, not in 0.25 m blocks);
-- a block is a target when it was seen but only from farther than ``epsilon_d``, or when it
-  was never seen and touches (4-neighbour) a block with seen floor (a frontier block; unseen
-  blocks elsewhere, e.g. inside walls or outside the room, are not targets). Unseen frontier
-  blocks carry ``unseen_value`` (100 m), so they rank above every seen block: the paper's
-  "highest m_o first" with never-seen = infinity;
-- a target block that stays above ``epsilon_d`` through ``max_attempts`` waypoint frames
-  (arrival and look-around, at the walking pitch) with it inside the view wedge is dropped
-  (occluded or out of sight): this bounds the number of waypoints, so exploration ends.
+Targets live on lattice *blocks* (the ``stride x stride`` map cells of a lattice cell). Block
+distance = min ``m_o`` of its cells (sparse frames leave holes in cells, not in blocks). A
+block is a target when seen only from farther than ``epsilon_d``, or when never seen but
+4-adjacent to an open seen-floor block (a frontier; unseen blocks inside walls or outside the
+room never are). Unseen frontier blocks are worth ``unseen_value`` (100 m): the paper's
+"highest m_o first" with never-seen = infinity. A target still above ``epsilon_d`` after
+``max_attempts`` waypoint frames (arrival, look-around; at the walking pitch) with it in the
+view wedge is dropped (occluded): this bounds the waypoints, so exploration ends.
 
-Waypoint scoring (closer-aligned): every lattice pose whose own block has seen floor, that is
-free, reachable and not the current pose gets ``score = max`` value of target blocks in its
-view wedge (distance in ``[min_view_dist, min(epsilon_d, max_view_radius)]`` and within
-``view_half_angle_deg`` of the heading); ``level = floor(score / score_bin) + 1``; the waypoint
-is the highest level, ties broken by the shortest path. The goal is kept until reached, no
-longer useful (level 0 or unreachable) or ``goal_patience`` steps old. At a waypoint the agent
-runs the ``look_around`` schedule (default three left turns, a full sweep); an episode starts
-with one sweep at the start pitch; otherwise the agent walks at ``walk_pitch_deg`` (-30 deg: at
-1.5 m camera height and 90 deg FOV the floor is visible from 0.4 m, at pitch 0 only beyond 1.5
-m, so no floor cell could get below ``epsilon_d = 1.5 m`` at pitch 0). Stop: ``DONE`` when no
-candidate pose remains (no reachable pose sees a target within ``epsilon_d``) or after
-``budget`` actions. Unknown cells are planned through optimistically; a failed ``MOVE_AHEAD``
-marks the lattice cell ahead blocked for good.
+Closer-aligned waypoint: among free, reachable lattice poses (not the current one) on seen
+floor, ``score`` = max target value in the pose's view wedge (blocks at ``min_view_dist`` ..
+``min(epsilon_d, max_view_radius)``, within ``view_half_angle_deg`` of the heading); the
+highest ``level = floor(score / score_bin) + 1`` wins, ties go to the shortest path. A goal is
+kept until reached, useless or ``goal_patience`` steps old. At a waypoint at least
+``sweep_spacing`` from the last sweep the agent runs ``look_around`` (default: three left
+turns); the episode starts with one sweep. It walks at ``walk_pitch_deg`` = -30: at 1.5 m and
+90 deg FOV the floor shows from 0.4 m, at pitch 0 only beyond 1.5 m. ``DONE`` when no
+candidate pose is left or after ``budget`` actions. Unknown cells are planned through; a
+failed ``MOVE_AHEAD`` blocks the lattice cell ahead for good.
 
-Coverage (TIDEE-style): a random reachable lattice cell whose block was never seen; kept until
-reached, seen, unreachable or stale; ``DONE`` when none remains (``coverage_wander`` instead
-walks to random known-floor cells until the budget ends).
+Coverage (TIDEE-style): a random reachable cell whose block was never seen, kept until
+reached, seen, unreachable or stale; ``DONE`` when none is left (``coverage_wander``: random
+known-floor cells until the budget ends).
 
-Retrace (unshuffle): walk the recorded walkthrough poses in order; a frame is aligned with
-recorded frame ``k`` when lattice position, heading and pitch step equal (the simulator puts
-the agent exactly on the lattice). A pose that is unreachable on the current map, or not
-reached within ``retrace_patience`` steps, is skipped for the next reachable, different one.
-``align[u]`` is the walkthrough frame index aligned with unshuffle frame ``u``, or -1.
+Retrace: walk the recorded poses in order; unshuffle frame ``u`` is aligned with walkthrough
+frame ``k`` (``align[u] = k``, else -1) when lattice position, heading and pitch step agree
+(the simulator keeps the agent on the lattice). A pose unreachable on the current map, or not
+reached in ``retrace_patience`` steps, is skipped for the next reachable, different one.
 
 Memory per room (``state_memory_bytes``): ``6 n_x n_y + 2 L_x L_y + 20 T_w + 4 (T_u + 1) + 62``
-bytes (maps; blocked + attempts; recorded poses; alignment; scalars). A step's transients
-are a few ``L_x L_y 4`` arrays (the wedge max is ``4 K`` static shifted slices, ``K`` =
-``wedge_size``, 97 blocks for a 3 m radius at 0.25 m) and one frame of ``H W`` points.
+bytes (maps; blocked, attempts; poses; alignment; scalars). Per step transients: a few
+``L_x L_y 4`` arrays (the wedge max is ``4 K`` static shifted slices, ``K = wedge_size``, 97
+at 3 m and 0.25 m) and one frame of points.
 """
 
 from __future__ import annotations
@@ -78,26 +71,18 @@ _LEVEL_SCALE = 1e4  # level * scale - path length: path lengths stay far below t
 
 @dataclasses.dataclass(frozen=True)
 class ExploreConfig:
-    """Static configuration (hashable). Distances in metres.
+    """Static configuration (hashable; metres). See the module docstring for the rules.
 
     Attributes:
       map, lattice, intr: map grid, planning lattice, camera intrinsics.
-      budget: walkthrough actions before ``DONE``; frames recorded: ``budget + 1``.
-      retrace_budget: unshuffle actions before ``DONE`` (T_u).
-      num_iters: planner relaxation rounds (bounds the straight runs of a path).
-      look_around: action ids run at every waypoint (and once at the start).
-      walk_pitch_deg: pitch kept while walking (a multiple of 30).
-      max_view_radius, min_view_dist, view_half_angle_deg: the static view wedge.
-      score_bin: metres per score level; unseen_value: value of an unseen frontier block.
-      max_attempts: waypoint frames a target block may survive in view before it is dropped.
-      goal_patience, retrace_patience: steps before a goal / retrace pose is given up.
-      sweep_spacing: a waypoint gets the look-around only this far from the last one.
-      coverage_wander: coverage walks to random known-floor cells once nothing is unseen.
+      budget: walkthrough actions (T_w = budget + 1 frames); retrace_budget: T_u actions.
+      num_iters: planner rounds (bounds the straight runs of a path).
+      look_around: action ids of a sweep; walk_pitch_deg: a multiple of 30.
     """
 
-    map: MapConfig = MapConfig()
-    lattice: LatticeConfig = LatticeConfig()
-    intr: Intrinsics = Intrinsics()
+    map: MapConfig = dataclasses.field(default_factory=MapConfig)
+    lattice: LatticeConfig = dataclasses.field(default_factory=LatticeConfig)
+    intr: Intrinsics = dataclasses.field(default_factory=Intrinsics)
     budget: int = 300
     retrace_budget: int = 300
     num_iters: int = 12
@@ -176,7 +161,7 @@ class AgentState(NamedTuple):
 def init_agent_state(cfg: ExploreConfig, key: Array) -> AgentState:
     """Fresh walkthrough state; ``key`` a legacy (2,) uint32 key (``jax.random.PRNGKey``)."""
     lat = cfg.lat_shape
-    i32 = lambda v: jnp.int32(v)  # noqa: E731
+    i32 = jnp.int32
     return AgentState(
         map=init_map(cfg.map),
         blocked=jnp.zeros(lat, jnp.bool_),
@@ -203,14 +188,18 @@ def state_memory_bytes(cfg: ExploreConfig) -> int:
     """Bytes of one room's ``AgentState`` (the formula of the module docstring)."""
     n_x, n_y = cfg.map.shape
     l_x, l_y = cfg.lat_shape
-    return 6 * n_x * n_y + 2 * l_x * l_y + 20 * cfg.walk_capacity + 4 * (cfg.retrace_budget + 1) + 62
+    return (
+        6 * n_x * n_y + 2 * l_x * l_y + 20 * cfg.walk_capacity + 4 * (cfg.retrace_budget + 1) + 62
+    )
 
 
 def _wedge(cfg: ExploreConfig) -> tuple[np.ndarray, np.ndarray]:
     """Static view wedge: offsets (4, K, 2) per heading and their distances (K,) in metres."""
     step = cfg.lattice.stride * cfg.map.cell_size
     r = int(cfg.max_view_radius / step + 1e-6)
-    da, db = (g.ravel() for g in np.meshgrid(np.arange(1, r + 1), np.arange(-r, r + 1), indexing="ij"))
+    da, db = (
+        g.ravel() for g in np.meshgrid(np.arange(1, r + 1), np.arange(-r, r + 1), indexing="ij")
+    )
     dist = np.hypot(da, db) * step
     tan = math.tan(math.radians(cfg.view_half_angle_deg))
     keep = (np.abs(db) <= da * tan + 1e-6) & (dist >= cfg.min_view_dist - 1e-6)
@@ -288,13 +277,17 @@ def _count_attempts(attempts, value, pos, heading, eps, cfg):
     return jnp.minimum(out, jnp.int8(cfg.max_attempts))
 
 
+def _lattice_pose(pose: Array, cfg: ExploreConfig) -> tuple[Array, Array, Array]:
+    """(..., 5) poses -> lattice position (..., 2) (clipped), heading (...), pitch step (...)."""
+    top = jnp.asarray(cfg.lat_shape) - 1
+    pos = jnp.clip(world_to_lattice(pose[..., :2], cfg.map, cfg.lattice), 0, top)
+    return pos, yaw_to_heading(pose[..., 3]), jnp.round(pose[..., 4] / LOOK_RAD).astype(jnp.int32)
+
+
 def _perceive(state: AgentState, obs: dict, cfg: ExploreConfig):
     """Fold the frame in; mark a failed move; decode the pose; free lattice."""
     pose = obs["pose"].astype(jnp.float32)
-    lx, ly = cfg.lat_shape
-    pos = jnp.clip(world_to_lattice(pose[:2], cfg.map, cfg.lattice), 0, jnp.asarray([lx - 1, ly - 1]))
-    heading = yaw_to_heading(pose[3])
-    pitch = jnp.round(pose[4] / LOOK_RAD).astype(jnp.int32)
+    pos, heading, pitch = _lattice_pose(pose, cfg)
     m = update_map(state.map, obs["depth"], pose, cfg.intr, cfg.map)
     failed = (state.last_action == A.MOVE_AHEAD) & ~jnp.asarray(obs["action_success"], bool)
     blocked = jnp.where(failed, ~mark_blocked(~state.blocked, pos, heading), state.blocked)
@@ -331,6 +324,15 @@ def _idle(old: AgentState, new: AgentState, action: Array):
     return state, jnp.where(keep, A.DONE, action).astype(jnp.int32)
 
 
+def _car_candidates(value, floor, free, d_from, eps, cfg):
+    """Candidate poses (Lx, Ly, 4) and their utility (level * scale - path length)."""
+    score = _wedge_scores(value, eps, cfg)
+    level = jnp.where(score > 0, jnp.floor(score / cfg.score_bin) + 1.0, 0.0)
+    reach = (d_from < UNREACHABLE) & (d_from > 0)
+    cand = floor[..., None] & free[..., None] & reach & (level > 0)
+    return cand, jnp.where(cand, level * _LEVEL_SCALE - d_from, -jnp.inf)
+
+
 def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool):
     n_look = len(cfg.look_around)
     lx, ly = cfg.lat_shape
@@ -347,7 +349,6 @@ def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool):
     value, blk_mo, floor = _targets(st.map, st.attempts, eps, cfg)
     attempts = st.attempts
     d_from = _reach_from(free, pos, heading, cfg)
-    reach = (d_from < UNREACHABLE) & (d_from > 0)
     key = st.key
     if coverage:
         here = jnp.zeros((lx, ly), jnp.bool_).at[pos[0], pos[1]].set(True)
@@ -362,12 +363,11 @@ def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool):
         useful = cand[g[0], g[1]]
     else:
         at_wp = (look_idx <= n_look) & (pitch == cfg.walk_pitch_idx)
-        attempts = jnp.where(at_wp, _count_attempts(attempts, value, pos, heading, eps, cfg), attempts)
+        attempts = jnp.where(
+            at_wp, _count_attempts(attempts, value, pos, heading, eps, cfg), attempts
+        )
         value = jnp.where(attempts < cfg.max_attempts, value, 0.0)
-        score = _wedge_scores(value, eps, cfg)
-        level = jnp.where(score > 0, jnp.floor(score / cfg.score_bin) + 1.0, 0.0)
-        cand = floor[..., None] & free[..., None] & reach & (level > 0)
-        util = jnp.where(cand, level * _LEVEL_SCALE - d_from, -jnp.inf)
+        cand, util = _car_candidates(value, floor, free, d_from, eps, cfg)
         flat = jnp.argmax(util.ravel())
         best = jnp.stack([flat // (4 * ly), (flat // 4) % ly, flat % 4]).astype(jnp.int32)
         useful = cand[g[0], g[1], jnp.maximum(g[2], 0)]
@@ -375,14 +375,15 @@ def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool):
     pick = ~goal_ok & ~looking
     goal = jnp.where(pick, best, g)
     has_goal = jnp.where(pick, cand.any(), goal_ok)
-    heads = jnp.arange(4)
     goal_mask = jnp.zeros((lx, ly), jnp.bool_).at[goal[0], goal[1]].set(True)[..., None]
-    goal_mask = goal_mask & ((goal[2] < 0) | (heads == goal[2]))
+    goal_mask = goal_mask & ((goal[2] < 0) | (jnp.arange(4) == goal[2]))
     nav = _nav_action(free, goal_mask, pos, heading, cfg)
     look_act = jnp.asarray(cfg.look_around + (A.DONE,), jnp.int32)[jnp.minimum(look_idx, n_look)]
     fix = pitch != cfg.walk_pitch_idx
     action = jnp.where(has_goal, nav, A.DONE)
-    action = jnp.where(looking, look_act, jnp.where(fix, _pitch_action(pitch, cfg.walk_pitch_idx), action))
+    action = jnp.where(
+        looking, look_act, jnp.where(fix, _pitch_action(pitch, cfg.walk_pitch_idx), action)
+    )
     action = jnp.where(st.step >= cfg.budget, A.DONE, action).astype(jnp.int32)
     new = st._replace(
         attempts=attempts,
@@ -407,11 +408,11 @@ def explore_step(
     """One closer-aligned walkthrough step.
 
     Args:
-      state: ``AgentState``; obs: CONVENTIONS observation (rgb, depth (H, W), pose (5,),
-        action_success, holding); params: traced ``ExploreParams``; cfg: static config.
+      state: ``AgentState``; obs: CONVENTIONS observation (depth (H, W), pose (5,),
+        action_success, ...); params: traced ``ExploreParams``; cfg: static config.
 
     Returns:
-      ``(state, action_id)``, action_id () int32 (``DONE`` once finished, and after).
+      ``(state, action_id)``, () int32 (``DONE`` once finished, and after).
     """
     return _walk_step(state, obs, params.epsilon_d, cfg, coverage=False)
 
@@ -419,10 +420,7 @@ def explore_step(
 def coverage_step(
     state: AgentState, obs: dict, params: ExploreParams, cfg: ExploreConfig
 ) -> tuple[AgentState, Array]:
-    """One coverage-baseline walkthrough step (random unseen reachable targets; seeded key).
-
-    Same arguments and result as ``explore_step``; ``params`` is unused (kept for one API).
-    """
+    """One coverage-baseline step (seeded random targets); as ``explore_step``."""
     return _walk_step(state, obs, params.epsilon_d, cfg, coverage=True)
 
 
@@ -430,13 +428,9 @@ def pending_targets(state: AgentState, params: ExploreParams, cfg: ExploreConfig
     """int32 number of candidate waypoint poses left (0 means nothing above epsilon_d)."""
     eps = jnp.asarray(params.epsilon_d, jnp.float32)
     free = lattice_free_from_obstacles(state.map.obstacle, cfg.lattice) & ~state.blocked
-    pose = state.traj[jnp.clip(state.traj_len - 1, 0)]
-    lx, ly = cfg.lat_shape
-    pos = jnp.clip(world_to_lattice(pose[:2], cfg.map, cfg.lattice), 0, jnp.asarray([lx - 1, ly - 1]))
-    d_from = _reach_from(free, pos, yaw_to_heading(pose[3]), cfg)
+    pos, heading, _ = _lattice_pose(state.traj[jnp.clip(state.traj_len - 1, 0)], cfg)
     value, _, floor = _targets(state.map, state.attempts, eps, cfg)
-    level = _wedge_scores(value, eps, cfg)
-    cand = floor[..., None] & free[..., None] & (d_from < UNREACHABLE) & (level > 0)
+    cand, _ = _car_candidates(value, floor, free, _reach_from(free, pos, heading, cfg), eps, cfg)
     return jnp.sum(cand, dtype=jnp.int32)
 
 
@@ -450,21 +444,16 @@ def start_retrace(state: AgentState, cfg: ExploreConfig, keep_map: bool = True) 
 
 
 def retrace_step(state: AgentState, obs: dict, cfg: ExploreConfig) -> tuple[AgentState, Array]:
-    """One unshuffle retrace step (state from ``start_retrace``).
-
-    Args:
-      state: ``AgentState``; obs: CONVENTIONS observation; cfg: static config.
+    """One unshuffle retrace step (state from ``start_retrace``; obs, cfg as ``explore_step``).
 
     Returns:
-      ``(state, action_id)``; ``state.align[u]`` holds the walkthrough frame aligned with
-      unshuffle frame ``u`` (or -1); ``DONE`` after the last pose or ``retrace_budget``.
+      ``(state, action_id)``; ``state.align[u]``: walkthrough frame aligned with unshuffle
+      frame ``u`` (or -1); ``DONE`` after the last pose or ``retrace_budget`` actions.
     """
     st, free, pos, heading, pitch = _perceive(state, obs, cfg)
     lx, ly = cfg.lat_shape
     n = st.traj_len
-    rp = jnp.clip(world_to_lattice(st.traj[:, :2], cfg.map, cfg.lattice), 0, jnp.asarray([lx - 1, ly - 1]))
-    rh = yaw_to_heading(st.traj[:, 3])
-    rpi = jnp.round(st.traj[:, 4] / LOOK_RAD).astype(jnp.int32)
+    rp, rh, rpi = _lattice_pose(st.traj, cfg)
     d_from = _reach_from(free, pos, heading, cfg)
     reach = d_from[rp[:, 0], rp[:, 1], rh] < UNREACHABLE
     idx = jnp.arange(st.traj.shape[0])

@@ -19,7 +19,7 @@ import numpy as np
 CAM_Z = 1.5
 RADIUS = 0.2
 STEP = 0.25
-N_SLOTS = 14  # 4 walls, 3 furniture, 5 small, 2 spare (obstacles placed by tests)
+N_SLOTS = 17  # 4 walls, 3 furniture, 8 small, 2 spare (obstacles placed by tests)
 
 
 class Room(NamedTuple):
@@ -54,7 +54,7 @@ def _disc_hits(xy, boxes):
     return False
 
 
-def make_room(rng: np.random.Generator, size=None, n_furn=3, n_small=5):
+def make_room(rng: np.random.Generator, size=None, n_furn=3, n_small=8):
     """Random room [0, W] x [0, D]; returns ``(Room, start_pose (5,))`` (pitch 0)."""
     w, d = size if size is not None else rng.choice(np.arange(3.0, 6.01, 0.25), 2)
     boxes = [

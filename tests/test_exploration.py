@@ -7,12 +7,12 @@ over ``epsilon_d``), shared by the tests through module fixtures.
 import functools
 import math
 
+import fake_env as F
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import fake_env as F
 from cavr_jax import actions as A
 from cavr_jax import exploration as X
 from cavr_jax.geometry import Intrinsics, depth_to_world
@@ -34,7 +34,8 @@ TRACES = []
 
 
 def rollout(room, pose, key, eps, coverage):
-    """One room's walkthrough: (final env, final agent, actions (T,), seen cells per step (T,))."""
+    """One room's walkthrough: final env and agent, actions (T,), seen cells per step (T,),
+    and the candidate waypoints left at the end."""
     TRACES.append(coverage)
     env, ag = F.reset(room, pose, HW), X.init_agent_state(CFG, key)
     params = X.ExploreParams(eps)
@@ -47,11 +48,15 @@ def rollout(room, pose, key, eps, coverage):
         return (F.step(room, env, a, HW), ag), (a, seen)
 
     (env, ag), (acts, seen) = jax.lax.scan(body, (env, ag), None, length=CFG.budget + 1)
-    return env, ag, acts, seen
+    return env, ag, acts, seen, X.pending_targets(ag, params, CFG)
 
 
 def stack(trees):
     return jax.tree.map(lambda *x: jnp.stack(x), *trees)
+
+
+def take(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +92,7 @@ def cov(rooms):
 @functools.partial(jax.jit, static_argnums=1)
 def block_stats(maps, depth):
     """``X.block_stats`` over leading batch axes: (min m_o, floor, obstacle), each (..., Lx, Ly)."""
-    fn = lambda m: X.block_stats(m, CFG)  # noqa: E731
+    fn = functools.partial(X.block_stats, cfg=CFG)
     for _ in range(depth):
         fn = jax.vmap(fn)
     return fn(maps)
@@ -127,7 +132,7 @@ def test_fake_env_agrees_with_geometry():
 
 
 def test_one_program_over_rooms_of_different_sizes_and_eps(rooms, car):
-    (env, ag, acts, seen), n_traces = car
+    (_, ag, acts, seen, _), n_traces = car
     room, _ = rooms
     sizes = {(float(room.boxes[i, 1, 0]), float(room.boxes[i, 3, 1])) for i in range(N_ROOMS)}
     assert len(sizes) >= 8
@@ -143,14 +148,13 @@ def test_one_program_over_rooms_of_different_sizes_and_eps(rooms, car):
 
 
 def test_stops_when_nothing_above_eps(rooms, car):
-    (env, ag, acts, _), _ = car
+    (_, ag, acts, _, pending), _ = car
     acts = np.asarray(acts)[2]  # epsilon_d = 3 m: finishes well inside the budget
     first_done = np.argmax(acts == A.DONE, axis=-1)
     assert (first_done < CFG.budget).all()
-    assert all((acts[i, first_done[i]:] == A.DONE).all() for i in range(N_ROOMS))
+    assert all((acts[i, first_done[i] :] == A.DONE).all() for i in range(N_ROOMS))
     ag3 = jax.tree.map(lambda x: x[2], ag)
-    pending = jax.vmap(lambda s: X.pending_targets(s, X.default_params(3.0), CFG))(ag3)
-    assert (np.asarray(pending) == 0).all()
+    assert (np.asarray(pending)[2] == 0).all()
     room, _ = rooms
     m_o_all = np.asarray(block_stats(ag3.map, 1)[0])
     for i in range(N_ROOMS):  # seen room blocks are almost all within epsilon_d
@@ -160,7 +164,7 @@ def test_stops_when_nothing_above_eps(rooms, car):
 
 
 def test_smaller_eps_more_steps_lower_distance(rooms, car):
-    (env, ag, acts, _), _ = car
+    (_, ag, acts, _, _), _ = car
     room, _ = rooms
     steps = (np.asarray(acts) != A.DONE).sum(-1).mean(-1)  # per epsilon_d
     mean_mo = np.zeros((len(EPS), N_ROOMS))
@@ -175,17 +179,28 @@ def test_smaller_eps_more_steps_lower_distance(rooms, car):
 
 def test_closer_aligned_beats_coverage(rooms, car, cov):
     room, _ = rooms
-    (env, _, acts, _), _ = car
-    c_env, _, c_acts, _ = cov
+    (env, _, acts, _, _), _ = car
+    c_env, _, c_acts, _, _ = cov
     car_frac = small_within(jax.tree.map(lambda x: x[1], env), room)
     cov_frac = small_within(jax.tree.map(lambda x: x[:N_ROOMS], c_env), room)
     diff = car_frac - cov_frac
     t = diff.mean() / (diff.std(ddof=1) / math.sqrt(N_ROOMS))
     car_steps = (np.asarray(acts)[1] != A.DONE).sum(-1).mean()
     cov_steps = (np.asarray(c_acts)[:N_ROOMS] != A.DONE).sum(-1).mean()
-    print(f"small boxes within 1.5 m: CAR {car_frac.mean():.3f} ({car_steps:.0f} steps), "
-          f"coverage {cov_frac.mean():.3f} ({cov_steps:.0f} steps), paired t {t:.2f}")
-    assert diff.mean() > 0.05 and t > 2.0
+    small = np.asarray(room.small)
+    car_obj = (np.asarray(env.seen)[1] <= 1.5)[small]
+    cov_obj = (np.asarray(c_env.seen)[:N_ROOMS] <= 1.5)[small]
+    only_car, only_cov = int((car_obj & ~cov_obj).sum()), int((cov_obj & ~car_obj).sum())
+    p_sign = sum(
+        math.comb(only_car + only_cov, k) for k in range(only_car, only_car + only_cov + 1)
+    )
+    p_sign /= 2 ** (only_car + only_cov)  # one-sided sign test on the discordant objects
+    print(
+        f"small boxes within 1.5 m: CAR {car_frac.mean():.3f} ({car_steps:.0f} steps), "
+        f"coverage {cov_frac.mean():.3f} ({cov_steps:.0f} steps), paired t over rooms {t:.2f}, "
+        f"objects only CAR {only_car} / only coverage {only_cov} (sign test p {p_sign:.1e})"
+    )
+    assert diff.mean() > 0.05 and t > 2.0 and p_sign < 0.01
 
 
 def test_coverage_is_seeded(cov):
@@ -195,13 +210,17 @@ def test_coverage_is_seeded(cov):
 
 
 def _lattice_key(p):
-    return (round(p[0] / 0.25), round(p[1] / 0.25), round(p[3] / (math.pi / 2)) % 4,
-            round(p[4] / (math.pi / 6)))
+    return (
+        round(p[0] / 0.25),
+        round(p[1] / 0.25),
+        round(p[3] / (math.pi / 2)) % 4,
+        round(p[4] / (math.pi / 6)),
+    )
 
 
 def test_retrace_aligns_and_skips_blocked_pose(rooms, car):
     room, pose = rooms
-    (_, ag, _, _), _ = car
+    (_, ag, _, _, _), _ = car
     n_r = 3
     walk = jax.tree.map(lambda x: x[1, :n_r], ag)  # epsilon_d = 1.5 walkthroughs
     traj, n = np.asarray(walk.traj), np.asarray(walk.traj_len)
@@ -212,9 +231,10 @@ def test_retrace_aligns_and_skips_blocked_pose(rooms, car):
         t = moves[len(moves) // 2]
         x, y = traj[i, t, :2]
         blocked_frame.append([s for s in range(n[i]) if keys[s][:2] == keys[t][:2]])
-        rooms_u.append(F.add_box(jax.tree.map(lambda v: v[i], room), F.N_SLOTS - 1,
-                                 (x - 0.1, y - 0.1, 0.0, x + 0.1, y + 0.1, 0.5)))
-    rooms_u = stack([jax.tree.map(lambda v: v[i], room) for i in range(n_r)] + rooms_u)
+        rooms_u.append(
+            F.add_box(take(room, i), F.N_SLOTS - 1, (x - 0.1, y - 0.1, 0.0, x + 0.1, y + 0.1, 0.5))
+        )
+    rooms_u = stack([take(room, i) for i in range(n_r)] + rooms_u)
     idx = jnp.asarray(list(range(n_r)) * 2)
     walk2 = jax.tree.map(lambda x: x[idx], walk)
 
