@@ -149,7 +149,8 @@ def test_small_training_beats_chance(trained):
     out, metrics = trained
     assert metrics["complete"] and metrics["epochs_done"] == 6
     assert metrics["test_pairs"] == split_sizes(1500)[1] == 136
-    # Measured (seed 0, CPU): AUC 0.75, other-family AUC 0.93, accuracy 0.72.
+    # Measured on CPU: seed 0 AUC 0.741, other-family AUC 0.893, accuracy 0.713; seeds 0-4
+    # AUC 0.683-0.748, other-family 0.855-0.919, accuracy 0.676-0.713.
     assert metrics["test_auc"] > 0.62
     assert metrics["test_auc_other_family_negatives"] > 0.8
     assert metrics["test_accuracy"] > 0.6

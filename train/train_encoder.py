@@ -150,8 +150,8 @@ def _check_resumable(out_dir: Path, run_config: dict) -> None:
         old = json.loads(path.read_text())
     except (OSError, ValueError):
         raise RunError(f"{path} is not readable JSON; use a new --out folder.") from None
-    diff = sorted(k for k in set(old) | set(run_config)
-                  if k != "epochs" and old.get(k) != run_config.get(k))
+    new = json.loads(json.dumps(run_config))  # tuples as lists, as read back
+    diff = sorted(k for k in set(old) | set(new) if k != "epochs" and old.get(k) != new.get(k))
     if diff:
         raise RunError(f"{out_dir} holds a run with a different {diff[0]!r}; "
                        "use a new --out folder or the same settings.")
