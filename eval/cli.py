@@ -48,9 +48,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", default=None, help="read this dataset folder instead of generating")
 
     e = sub.add_parser("eval", help="evaluate an agent on a split (RoomR metrics)")
-    _add_dataset_args(e, episodes_default=20)
-    e.add_argument("--agent", default="null", help="agent to run (default null: the RoomR "
-                   "do-nothing baseline; the CAVR agent lands with the agent issues)")
+    _add_dataset_args(e, episodes_default=8)
+    e.add_argument("--agent", default="cavr", help="cavr (default), coverage, oracle or null "
+                   "(RoomR's do-nothing baseline)")
+    e.add_argument("--batch", type=_nonneg_int("--batch"), default=8,
+                   help="rooms per batch of the compiled episode program (default 8)")
+    e.add_argument("--preset", default="quick", choices=("quick", "full"),
+                   help="quick (default: 24x24 frames, 80-step stages, minutes on a CPU) or "
+                   "full (32x32, RoomR budgets: 300-step walkthrough and unshuffle)")
+    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="agent parameter (epsilon_d, change_threshold, dbscan_eps, "
+                   "dbscan_min_samples, min_weight) or episode setting (e.g. resolution=32)")
+    e.add_argument("--encoder", default=None, help="encoder checkpoint (run folder or "
+                   "checkpoint folder from train-encoder; default: the shipped one)")
     e.add_argument("--out", default="runs/eval", help="run folder (default runs/eval)")
     e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
 
