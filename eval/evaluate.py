@@ -126,6 +126,9 @@ def _rows(arrays, rows, out) -> list[dict]:
 def run(args) -> int:
     if args.agent not in AGENTS:
         raise UsageError(f"Unknown agent '{args.agent}'; known: {', '.join(AGENTS)}.")
+    from envs.dataset import check_request
+
+    check_request(args.dataset, args.split, args.episodes)
     if args.dataset != "roomr":
         raise UsageError(f"The episode program runs the roomr template; got --dataset "
                          f"'{args.dataset}' (mrmir evaluation is not available yet).")

@@ -1,0 +1,62 @@
+"""`cavr eval`: the README's main job, the run folder, resuming, bad input."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+
+def _eval(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "eval.cli", "eval", *args],
+                          capture_output=True, text=True, env=env)
+
+
+def _csv(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_main_job_quick_default_solves_some_episodes(tmp_path):
+    out = tmp_path / "run"
+    r = _eval("--out", str(out))  # the README's `cavr eval`, with its quick default
+    assert r.returncode == 0, r.stderr
+    rows = _csv(out / "episodes.csv")
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert len(rows) == 8 and metrics["eval/episodes"] == 8
+    success = np.array([float(r["success"]) for r in rows])
+    assert abs(metrics["unshuffle/success"]["mean"] - success.mean()) < 1e-9
+    assert success.mean() > 0.2  # the CAVR agent fixes changes end to end
+    assert json.loads((out / "config.json").read_text())["agent"] == "cavr"
+
+
+def test_resume_and_config_mismatch(tmp_path):
+    out = tmp_path / "null"
+    args = ("--agent", "null", "--episodes", "12", "--batch", "4", "--out", str(out))
+    assert _eval(*args).returncode == 0
+    first = (out / "episodes.csv").read_text()
+    # a run killed after two of its three batches: the last batch and the results are gone
+    os.remove(out / "partial" / "batch_00002.json")
+    os.remove(out / "episodes.csv")
+    os.remove(out / "metrics.json")
+    r = _eval(*args)
+    assert r.returncode == 0, r.stderr
+    assert (out / "episodes.csv").read_text() == first  # nothing lost, nothing twice
+    rows = _csv(out / "episodes.csv")
+    assert [int(x["episode_id"]) for x in rows] == list(range(12))
+    bad = _eval("--agent", "null", "--episodes", "6", "--batch", "4", "--out", str(out))
+    assert bad.returncode == 2 and "different config" in bad.stderr
+    assert (out / "episodes.csv").read_text() == first  # nothing overwritten
+
+
+def test_bad_input(tmp_path):
+    for args, needle in ((["--agent", "robot"], "Unknown agent 'robot'"),
+                         (["--set", "epsilon_d=far"], "needs a number"),
+                         (["--set", "wibble=3"], "Unknown parameter 'wibble'"),
+                         (["--episodes", "0"], "positive"),
+                         (["--dataset", "kitchen"], "Unknown dataset")):
+        r = _eval(*args, "--out", str(tmp_path / "x"))
+        assert r.returncode == 2, (args, r.stderr)
+        assert needle in r.stderr and "Traceback" not in r.stderr
