@@ -208,6 +208,33 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     }
 
 
+def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key):
+    """The walkthrough stage alone (for exploration studies): ground-truth diagnostics."""
+    ecfg, xcfg = cfg.env(), cfg.explore()
+    n_obj = tp.template_model("roomr")[1].cap.objects
+    xparams = exploration.ExploreParams(params.epsilon_d)
+    walk_fn = exploration.coverage_step if cfg.agent == "coverage" else exploration.explore_step
+
+    def body(carry, _):
+        ws, ag, close = carry
+        close = _object_close(close, ws.obs, ws, cfg)
+        ag, a = walk_fn(ag, E.agent_view(ws.obs), xparams, xcfg)
+        return (E.step(ecfg, ws, a, jnp.zeros(3, jnp.float32)), ag, close), None
+
+    init = (E.reset(ecfg, task, E.WALKTHROUGH), exploration.init_agent_state(xcfg, key),
+            jnp.full(n_obj, jnp.inf))
+    (ws, ag, close), _ = jax.lax.scan(body, init, None, length=cfg.walk_steps + 1)
+    valid = task.fields["obj_valid"]
+    return {"objects_seen_close": jnp.sum(valid & (close <= params.epsilon_d)),
+            "objects": valid.sum(), "steps_walkthrough": ws.steps,
+            "min_distance": jnp.where(valid, close, jnp.nan)}
+
+
+@functools.lru_cache(maxsize=None)
+def walkthrough_program(cfg: EpisodeConfig):
+    return jax.jit(jax.vmap(functools.partial(run_walkthrough, cfg), in_axes=(None, 0, 0)))
+
+
 @functools.lru_cache(maxsize=None)
 def episode_program(cfg: EpisodeConfig):
     """jit(vmap(run_episode)) over rooms: (params, tasks, encoder_params, keys) -> dict."""

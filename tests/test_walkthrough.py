@@ -1,0 +1,44 @@
+"""Closer-aligned-retrace against the coverage baseline on generated roomr rooms."""
+
+import jax
+import numpy as np
+from scipy import stats
+
+from envs import env as E
+from eval import episode as EP
+
+
+def test_car_sees_more_objects_close_than_coverage(roomr_small):
+    arrays, _ = roomr_small
+    rows = list(range(0, 100, 2))  # 50 walkthroughs: two scenes, different start poses
+    tasks = E.tasks_from_dataset(arrays, rows)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(rows))
+    seen = {}
+    for agent in ("cavr", "coverage"):
+        cfg = EP.EpisodeConfig(agent=agent, resolution=16, walk_steps=100)
+        out = EP.walkthrough_program(cfg)(EP.default_params(), tasks, keys)
+        seen[agent] = np.asarray(out["objects_seen_close"])
+        total = np.asarray(out["objects"])
+        assert np.all(np.asarray(out["steps_walkthrough"]) <= 101)
+    diff = seen["cavr"] - seen["coverage"]
+    wins, losses = int((diff > 0).sum()), int((diff < 0).sum())
+    print(f"seen within 1.5 m: CAR {seen['cavr'].sum() / total.sum():.3f}, coverage "
+          f"{seen['coverage'].sum() / total.sum():.3f}; rooms won {wins}, lost {losses}")
+    assert seen["cavr"].sum() > seen["coverage"].sum()
+    # beyond noise: one-sided sign test over the rooms where the two differ
+    assert stats.binomtest(wins, wins + losses, 0.5, alternative="greater").pvalue < 0.05
+
+
+def test_epsilon_d_values_run_as_one_program(roomr_small):
+    arrays, _ = roomr_small
+    rows = [0, 60]
+    tasks = E.tasks_from_dataset(arrays, rows)
+    keys = jax.random.split(jax.random.PRNGKey(1), len(rows))
+    cfg = EP.EpisodeConfig(agent="cavr", resolution=16, walk_steps=40)
+    prog = jax.jit(jax.vmap(
+        lambda eps: jax.vmap(lambda t, k: EP.run_walkthrough(
+            cfg, EP.default_params()._replace(epsilon_d=eps), t, k))(tasks, keys)))
+    out = prog(np.array([1.0, 1.5, 3.0], np.float32))
+    steps = np.asarray(out["steps_walkthrough"])  # (3 values, 2 rooms)
+    assert steps.shape == (3, 2)
+    assert np.all(steps[2] <= steps[0])  # a looser threshold never walks longer
