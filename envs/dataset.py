@@ -23,7 +23,7 @@ from envs import template as tp
 from envs.scene import generate_scene
 from envs.tasks import SceneTasks
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"
 FAMILIES = ("roomr", "mrmir")
 SPLITS = ("train", "val", "test")
 SCENES = {"roomr": {"train": 80, "val": 20, "test": 20},
@@ -32,8 +32,9 @@ EPISODES_PER_SCENE = {"roomr": 50, "mrmir": 1}
 SCENE_KEYS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_rbound", "geom_texture",
               "body_pos", "body_quat", "body_mass", "body_inertia", "obj_valid", "obj_half",
               "obj_family", "open_valid", "open_qmax", "open_piece", "area", "room_rects",
-              "goal_qpos", "scene_seed")
+              "goal_qpos", "scene_seed", "reachable")
 MAX_RECTS = 8
+REACH_GRID = 96  # lattice cells per side of the stored reachable-floor mask (x = 0.25 i)
 EPISODE_KEYS = ("episode_id", "scene_index", "episode_index", "start_qpos", "agent_start",
                 "moved", "open_changed", "start_energy", "explore_budget", "nav_budget")
 
@@ -130,8 +131,21 @@ def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int
             sc["goal_qpos"] = st.goal_qpos
             sc["scene_seed"] = np.array([scene_index, attempt])
             sc["room_rects"] = rects
+            sc["reachable"] = _reachable_grid(st)
             return sc, [tasks[i] for i in episode_indices]
     raise RuntimeError(f"scene {scene_index} of {family}/{split} failed 20 attempts")
+
+
+def _reachable_grid(st) -> np.ndarray:
+    """(REACH_GRID, REACH_GRID) bool: lattice cells the agent can reach in the goal state."""
+    xs, ys, reach = st.reachable(st.goal_qpos)
+    out = np.zeros((REACH_GRID, REACH_GRID), bool)
+    i = np.round(xs / 0.25).astype(int)
+    j = np.round(ys / 0.25).astype(int)
+    ii, jj = np.meshgrid(i, j, indexing="ij")
+    keep = reach & (ii >= 0) & (jj >= 0) & (ii < REACH_GRID) & (jj < REACH_GRID)
+    out[ii[keep], jj[keep]] = True
+    return out
 
 
 def _work(args):

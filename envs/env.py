@@ -119,7 +119,7 @@ def _observe(cfg: EnvConfig, state: State, success) -> dict:
         d = mjx.kinematics(m, mjx.make_data(m).replace(qpos=state.qpos))
         table = observe.room_table(cfg.family, f)
         frame = render_ref(st["mx"], d, pose, cfg.camera, geom_size=f["geom_size"],
-                           active=table.active)
+                           geom_rgba=f["geom_rgba"], active=table.active)
         frame["rgb"] = jnp.zeros(frame["depth"].shape + (3,), jnp.uint8)
     else:
         xpos, xmat = _kinematics(cfg, f, state.qpos)
@@ -285,6 +285,7 @@ def tasks_from_dataset(arrays: dict, rows) -> Task:
         fields[k] = jnp.asarray(arrays[k][s].astype(bool))
     for k in ("obj_half", "open_qmax", "room_rects"):
         fields[k] = jnp.asarray(arrays[k][s], jnp.float32)
+    fields["reachable"] = jnp.asarray(arrays["reachable"][s].astype(bool))
     return Task(fields=fields, goal_qpos=jnp.asarray(arrays["goal_qpos"][s], jnp.float32),
                 start_qpos=jnp.asarray(arrays["start_qpos"][rows], jnp.float32),
                 agent_start=jnp.asarray(arrays["agent_start"][rows], jnp.int32))

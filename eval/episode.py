@@ -93,6 +93,23 @@ def _object_close(close, obs, state: E.State, cfg: EpisodeConfig):
     return close.at[jnp.where(slot >= 0, slot, n)].min(d, mode="drop")
 
 
+def _floor_seen(seen, obs, task: E.Task, cfg: EpisodeConfig):
+    """Marks the 0.25 m lattice cells in which a floor point has been seen (ground truth)."""
+    lay = tp.template_model("roomr")[1]
+    gid = obs["_geom_id"].reshape(-1)
+    pts = backproject(obs["depth"], obs["pose"], cfg.env().camera).reshape(-1, 3)
+    ij = jnp.round(pts[:, :2] / 0.25).astype(jnp.int32)
+    n = seen.shape[0]
+    ok = (gid == lay.floor) & (ij >= 0).all(-1) & (ij < n).all(-1)
+    ij = jnp.where(ok[:, None], ij, n)
+    return seen.at[ij[:, 0], ij[:, 1]].set(True, mode="drop")
+
+
+def _coverage(seen, task: E.Task):
+    reach = task.fields["reachable"]
+    return jnp.sum(seen & reach) / jnp.maximum(reach.sum(), 1)
+
+
 def _oracle_goals(cfg: EpisodeConfig, task: E.Task):
     lay = tp.template_model("roomr")[1]
     start, _ = truth.object_poses(lay, task.start_qpos)
@@ -119,18 +136,20 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     walk_fn = exploration.coverage_step if cfg.agent == "coverage" else exploration.explore_step
 
     def walk_body(carry, _):
-        ws, ag, close = carry
+        ws, ag, close, floor = carry
         obs = ws.obs
         close = _object_close(close, obs, ws, cfg)
+        floor = _floor_seen(floor, obs, task, cfg)
         ag, a = walk_fn(ag, E.agent_view(obs), xparams, xcfg)
         rec = (obs["depth"], obs["rgb"], obs["pose"])
-        return (E.step(ecfg, ws, a, zero3), ag, close), rec
+        return (E.step(ecfg, ws, a, zero3), ag, close, floor), rec
 
     ws = E.reset(ecfg, task, E.WALKTHROUGH)
     ag = exploration.init_agent_state(xcfg, key)
     close0 = jnp.full(n_obj, jnp.inf)
-    (ws, ag, close), (wd, wr, wp) = jax.lax.scan(walk_body, (ws, ag, close0), None,
-                                                 length=cfg.walk_steps + 1)
+    floor0 = jnp.zeros(task.fields["reachable"].shape, bool)
+    (ws, ag, close, floor), (wd, wr, wp) = jax.lax.scan(walk_body, (ws, ag, close0, floor0),
+                                                        None, length=cfg.walk_steps + 1)
 
     def unsh_body(carry, _):
         us, ag, cloud = carry
@@ -197,6 +216,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
         "start_energy": m["start_energy_total"], "end_energy": m["end_energy_total"],
         "steps_walkthrough": ws.steps, "steps_unshuffle": unshuffle_steps,
         "steps_rearrange": rearrange_steps, "aligned_frames": aligned.sum(),
+        "coverage": _coverage(floor, task),
         "objects_seen_close": jnp.sum(valid_obj & (close <= params.epsilon_d))
         / jnp.maximum(valid_obj.sum(), 1),
         "objects_seen": jnp.sum(valid_obj & jnp.isfinite(close)) / jnp.maximum(valid_obj.sum(), 1),
@@ -216,16 +236,20 @@ def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key):
     walk_fn = exploration.coverage_step if cfg.agent == "coverage" else exploration.explore_step
 
     def body(carry, _):
-        ws, ag, close = carry
+        ws, ag, close, floor = carry
         close = _object_close(close, ws.obs, ws, cfg)
+        floor = _floor_seen(floor, ws.obs, task, cfg)
         ag, a = walk_fn(ag, E.agent_view(ws.obs), xparams, xcfg)
-        return (E.step(ecfg, ws, a, jnp.zeros(3, jnp.float32)), ag, close), None
+        return (E.step(ecfg, ws, a, jnp.zeros(3, jnp.float32)), ag, close, floor), None
 
     init = (E.reset(ecfg, task, E.WALKTHROUGH), exploration.init_agent_state(xcfg, key),
-            jnp.full(n_obj, jnp.inf))
-    (ws, ag, close), _ = jax.lax.scan(body, init, None, length=cfg.walk_steps + 1)
+            jnp.full(n_obj, jnp.inf), jnp.zeros(task.fields["reachable"].shape, bool))
+    (ws, ag, close, floor), _ = jax.lax.scan(body, init, None, length=cfg.walk_steps + 1)
     valid = task.fields["obj_valid"]
+    seen = jnp.isfinite(close) & valid
     return {"objects_seen_close": jnp.sum(valid & (close <= params.epsilon_d)),
+            "coverage": _coverage(floor, task),
+            "mean_min_distance": jnp.sum(jnp.where(seen, close, 0.0)) / jnp.maximum(seen.sum(), 1),
             "objects": valid.sum(), "steps_walkthrough": ws.steps,
             "min_distance": jnp.where(valid, close, jnp.nan)}
 

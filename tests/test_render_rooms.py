@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -119,3 +120,27 @@ def test_render_command_writes_checkable_files(tmp_path, roomr_small):
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "Unknown stage 'sideways'" in bad.stderr
     assert not os.path.exists(tmp_path / "x" / "depth.npy")
+
+
+def test_reference_path_and_agent_geometry_on_a_generated_room(roomr_small):
+    """The mjx.ray reference agrees with the fast path on a generated room, and the agent's
+    own back-projection (cavr_jax.geometry) puts floor pixels on the floor."""
+    from cavr_jax import geometry
+    from envs import env as E
+
+    arrays, _ = roomr_small
+    task = jax.tree_util.tree_map(lambda x: x[0], E.tasks_from_dataset(arrays, [1]))
+    frames = {}
+    for name in ("fast", "ref"):
+        cfg = E.EnvConfig("roomr", CameraConfig(resolution=RES), renderer=name)
+        s = jax.jit(lambda t, c=cfg: E.reset(c, t, E.UNSHUFFLE))(task)
+        frames[name] = (np.asarray(s.obs["depth"]), np.asarray(s.obs["_geom_id"]))
+        pose = s.obs["pose"]
+    off = _off_edge(frames["ref"][1])
+    np.testing.assert_allclose(frames["fast"][0][off], frames["ref"][0][off], atol=1e-4)
+    depth, gid = frames["fast"]
+    pts = np.asarray(geometry.depth_to_world(jnp.asarray(depth), pose,
+                                             geometry.Intrinsics(RES, RES)))
+    floor = gid == tp.template_model("roomr")[1].floor
+    assert floor.any()
+    np.testing.assert_allclose(pts[floor][:, 2], 0.0, atol=1e-4)

@@ -19,6 +19,9 @@ def test_car_sees_more_objects_close_than_coverage(roomr_small):
         out = EP.walkthrough_program(cfg)(EP.default_params(), tasks, keys)
         seen[agent] = np.asarray(out["objects_seen_close"])
         total = np.asarray(out["objects"])
+        cov = np.asarray(out["coverage"])
+        assert np.all((cov > 0) & (cov <= 1)) and cov.mean() > 0.3  # reachable floor seen
+        assert np.all(np.isfinite(np.asarray(out["mean_min_distance"])))
         assert np.all(np.asarray(out["steps_walkthrough"]) <= 101)
     diff = seen["cavr"] - seen["coverage"]
     wins, losses = int((diff > 0).sum()), int((diff < 0).sum())
