@@ -23,7 +23,8 @@ from cavr_jax.exploration import AgentState
 from cavr_jax.planning import lattice_to_world
 
 GO_PICK, GO_DROP, TRY_OPEN, NEXT = 0, 1, 2, 3
-NEAR, FAR = 0.5, 1.25  # m, horizontal distance band of the pose from which to act
+NEAR, FAR = 0.4, 1.4  # m, horizontal distance band of the pose from which to act
+PICK_TRIES = 3  # approach poses tried before a failed pick-up counts as furniture
 
 
 class ExecState(NamedTuple):
@@ -40,13 +41,16 @@ class ExecState(NamedTuple):
     picked: jax.Array  # () int32 goals with a successful pickup
     placed: jax.Array  # () int32 goals with a successful drop
     opened: jax.Array  # () int32 goals with a successful open/close
+    tried: jax.Array  # (Lx, Ly) bool approach cells already tried for this goal
+    tries: jax.Array  # () int32 failed interactions for this goal
 
 
-def init_exec_state(pick, place, valid) -> ExecState:
+def init_exec_state(pick, place, valid, cfg: ExploreConfig) -> ExecState:
     """Goals in priority order (invalid rows are skipped)."""
     z = jnp.int32(0)
     return ExecState(jnp.asarray(pick, jnp.float32), jnp.asarray(place, jnp.float32),
-                     jnp.asarray(valid, bool), z, z, z, jnp.int32(-1), jnp.bool_(False), z, z, z)
+                     jnp.asarray(valid, bool), z, z, z, jnp.int32(-1), jnp.bool_(False), z, z, z,
+                     jnp.zeros(cfg.lat_shape, bool), z)
 
 
 def _target_pitch(cam, target):
@@ -80,8 +84,11 @@ def exec_step(ag: AgentState, ex: ExecState, obs: dict, nav_budget, cfg: Explore
     pick_failed = (ex.last_action == A.PICKUP) & ~ok
     dropped = (ex.last_action == A.DROP) & ok
     opened = (ex.last_action == A.OPEN_CLOSE)
+    retry = pick_failed & (ex.tries + 1 < PICK_TRIES)
+    tried = jnp.where(pick_failed, ex.tried.at[pos[0], pos[1]].set(True), ex.tried)
+    tries = ex.tries + pick_failed.astype(jnp.int32)
     phase = jnp.where(picked, GO_DROP, phase)
-    phase = jnp.where(pick_failed, TRY_OPEN, phase)
+    phase = jnp.where(pick_failed & ~retry, TRY_OPEN, phase)
     phase = jnp.where(dropped | opened, NEXT, phase)
     over = ex.goal_steps >= nav_budget
     phase = jnp.where(over & ~holding, NEXT, phase)
@@ -94,12 +101,15 @@ def exec_step(ag: AgentState, ex: ExecState, obs: dict, nav_budget, cfg: Explore
     goal = jnp.where(start, first, jnp.where(phase == NEXT, jnp.where(has_next, nxt, ex.valid.shape[0]), ex.goal))
     finished = (goal >= ex.valid.shape[0]) | ~jnp.any(ex.valid)
     phase = jnp.where((phase == NEXT) | start, GO_PICK, phase)
-    goal_steps = jnp.where((goal != ex.goal) | start, 0, ex.goal_steps + 1)
+    new_goal = (goal != ex.goal) | start
+    goal_steps = jnp.where(new_goal, 0, ex.goal_steps + 1)
+    tried = jnp.where(new_goal | picked, False, tried)
+    tries = jnp.where(new_goal | picked, 0, tries)
     k = jnp.clip(goal, 0, ex.valid.shape[0] - 1)
     target = jnp.where(phase == GO_DROP, ex.place[k], ex.pick[k])
 
     cam = obs["pose"][:3]
-    mask = _approach_mask(target, cfg)
+    mask = _approach_mask(target, cfg) & ~tried[..., None]
     at_pose = mask[pos[0], pos[1], heading]
     want_pitch = _target_pitch(cam, target)
     nav = _nav_action(free, mask, pos, heading, cfg)
@@ -116,5 +126,5 @@ def exec_step(ag: AgentState, ex: ExecState, obs: dict, nav_budget, cfg: Explore
     action = jnp.where(finished | ex.done, A.DONE, action).astype(jnp.int32)
     new = ExecState(ex.pick, ex.place, ex.valid, goal, phase, goal_steps, action,
                     ex.done | finished, ex.picked + picked, ex.placed + dropped,
-                    ex.opened + (opened & ok))
+                    ex.opened + (opened & ok), tried, tries)
     return ag._replace(last_action=action), new, action, point.astype(jnp.float32)

@@ -172,6 +172,24 @@ def _point_box_distance(p, centre, rot, half):
     return jnp.linalg.norm(jnp.maximum(jnp.abs(local) - half, 0.0), axis=-1)
 
 
+def _in_view(cam, pose, xpos, xmat, table, centres, geom_map, radius, cfg: EnvConfig):
+    """(K,) bool: the centre of slot k is in the camera's field of view and the ray to it
+    first meets slot k itself (or nothing before reaching it). Independent of resolution."""
+    v = centres - cam
+    dist = jnp.linalg.norm(v, axis=-1)
+    dirs = v / jnp.maximum(dist, 1e-6)[:, None]
+    t, gid = raycast(xpos, xmat, table, cam, dirs)
+    owner = jnp.where(gid >= 0, jnp.asarray(geom_map)[jnp.maximum(gid, 0)], -1)
+    k = jnp.arange(centres.shape[0])
+    clear = (owner == k) | (t >= dist - radius)
+    local = v @ camera_rotation(pose)  # camera axes: right, up, backward
+    half_fov = jnp.tan(jnp.deg2rad(cfg.camera.fovy_deg) / 2)
+    ahead = -local[:, 2]
+    in_fov = (ahead > 0) & (jnp.abs(local[:, 0]) <= half_fov * ahead) & (
+        jnp.abs(local[:, 1]) <= half_fov * ahead)
+    return clear & in_fov
+
+
 def _visible_slots(geom_id, geom_map, n):
     """(n,) bool: slot k owns some pixel of the frame."""
     slot = jnp.asarray(geom_map)[jnp.maximum(geom_id.reshape(-1), 0)]
@@ -207,9 +225,21 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     pos, quat = truth.object_poses(lay, state.qpos)
     rot = truth.quat_to_mat(quat)
     half = f["obj_half"]
+    xpos, xmat = _kinematics(cfg, f, state.qpos)
+    table = observe.room_table(cfg.family, f)
+    og = jnp.asarray(lay.openable_geoms)
+    pose = pose_of(state.xy, state.heading, state.pitch)
+    top = pos + jnp.einsum("nij,j->ni", rot, jnp.array([0.0, 0.0, 0.8])) * half[:, 2:3]
+    vis_obj = (_in_view(cam, pose, xpos, xmat, table, pos, jnp.asarray(st["geom_obj"]),
+                        jnp.max(half, -1), cfg)
+               | _in_view(cam, pose, xpos, xmat, table, top, jnp.asarray(st["geom_obj"]),
+                          0.2 * half[:, 2], cfg))
+    vis_open = _in_view(cam, pose, xpos, xmat, table, xpos[og], jnp.asarray(st["geom_open"]),
+                        jnp.max(f["geom_size"][og], -1), cfg)
+    # ... or some pixel of the current frame shows it
     gid = state.obs["_geom_id"]
-    vis_obj = _visible_slots(gid, st["geom_obj"], lay.cap.objects)
-    vis_open = _visible_slots(gid, st["geom_open"], lay.num_openables)
+    vis_obj = vis_obj | _visible_slots(gid, st["geom_obj"], lay.cap.objects)
+    vis_open = vis_open | _visible_slots(gid, st["geom_open"], lay.num_openables)
 
     # PICKUP: nearest visible object within reach of the agent and near the point.
     d_pt = _point_box_distance(point, pos, rot, half)
@@ -228,8 +258,6 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     h = jnp.maximum(state.held, 0)
     goal_pos, goal_quat = truth.object_poses(lay, state.task.goal_qpos)
     gp = goal_pos[h]
-    xpos, xmat = _kinematics(cfg, f, state.qpos)
-    table = observe.room_table(cfg.family, f)
     to_goal = gp - cam
     dist_goal = jnp.linalg.norm(to_goal)
     t_goal, _ = raycast(xpos, xmat, table, cam, (to_goal / jnp.maximum(dist_goal, 1e-6))[None])
@@ -250,7 +278,6 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     held = jnp.where(drop_ok, -1, held)
 
     # OPEN_CLOSE: toggle the openable at the point between its current and goal openness.
-    og = jnp.asarray(lay.openable_geoms)
     o_half = f["geom_size"][og]
     d_open = _point_box_distance(point, xpos[og], xmat[og], o_half)
     o_cand = (f["open_valid"] & vis_open & (d_open <= POINT_RADIUS)
@@ -286,6 +313,7 @@ def tasks_from_dataset(arrays: dict, rows) -> Task:
     for k in ("obj_half", "open_qmax", "room_rects"):
         fields[k] = jnp.asarray(arrays[k][s], jnp.float32)
     fields["reachable"] = jnp.asarray(arrays["reachable"][s].astype(bool))
+    fields["nav_budget"] = jnp.asarray(arrays["nav_budget"][rows], jnp.int32)
     return Task(fields=fields, goal_qpos=jnp.asarray(arrays["goal_qpos"][s], jnp.float32),
                 start_qpos=jnp.asarray(arrays["start_qpos"][rows], jnp.float32),
                 agent_start=jnp.asarray(arrays["agent_start"][rows], jnp.int32))

@@ -111,8 +111,9 @@ def main(argv=None) -> int:
             from eval import render_cmd
             return render_cmd.run(args)
     except (UsageError, ValueError, OSError) as err:
+        from cavr_jax.encoder_io import EncoderCheckpointError
         from envs.dataset import DatasetError
-        if not isinstance(err, (UsageError, DatasetError, OSError)):
+        if not isinstance(err, (UsageError, DatasetError, EncoderCheckpointError, OSError)):
             raise
         msg = str(err) if not isinstance(err, OSError) else f"{err.strerror}: '{err.filename}'."
         print(f"cavr {args.command}: {msg}", file=sys.stderr)

@@ -194,8 +194,8 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
         pick, place, valid = pick[order], place[order], valid[order]
         matches = ok.sum()
 
-    nav_budget = jnp.int32(50)
-    ex = executor.init_exec_state(pick, place, valid)
+    nav_budget = task.fields["nav_budget"]  # per-object navigation budget of the task
+    ex = executor.init_exec_state(pick, place, valid, xcfg)
     us = us.replace(done=jnp.bool_(False), steps=jnp.int32(0))
 
     def rearr_body(carry, _):

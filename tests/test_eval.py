@@ -60,3 +60,13 @@ def test_bad_input(tmp_path):
         r = _eval(*args, "--out", str(tmp_path / "x"))
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_foreign_encoder_checkpoint_is_one_sentence(tmp_path):
+    bad = tmp_path / "not_a_checkpoint"
+    bad.mkdir()
+    (bad / "encoder_config.json").write_text("{garbage")
+    r = _eval("--encoder", str(bad), "--episodes", "1", "--batch", "1", "--out",
+              str(tmp_path / "run"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert str(bad) in r.stderr
