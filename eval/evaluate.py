@@ -101,14 +101,17 @@ def _null_metrics():
     return jax.jit(jax.vmap(one))
 
 
-def mean_ci(x) -> dict:
+def mean_ci(x, lo=0.0, hi=None) -> dict:
+    """Mean and a normal-approximation 95% interval, clipped to the metric's range."""
     x = np.asarray(x, float)
     x = x[np.isfinite(x)]
     if len(x) == 0:
         return {"mean": None, "ci95": None, "n": 0}
     half = 1.96 * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else 0.0
-    return {"mean": float(x.mean()), "ci95": [float(x.mean() - half), float(x.mean() + half)],
-            "n": int(len(x))}
+    a, b = x.mean() - half, x.mean() + half
+    a = a if lo is None else max(a, lo)
+    b = b if hi is None else min(b, hi)
+    return {"mean": float(x.mean()), "ci95": [float(a), float(b)], "n": int(len(x))}
 
 
 def _rows(arrays, rows, out) -> list[dict]:
@@ -202,7 +205,9 @@ def run(args) -> int:
     w.writeheader()
     w.writerows(all_rows)
     write_bytes_atomic(os.path.join(args.out, "episodes.csv"), buf.getvalue().encode())
-    metrics = {f"unshuffle/{k}": mean_ci([r[k] for r in all_rows]) for k in METRIC_KEYS}
+    upper = {"success": 1.0, "fixed_strict": 1.0, "energy_remaining": None, "misplaced": None}
+    metrics = {f"unshuffle/{k}": mean_ci([r[k] for r in all_rows], 0.0, upper[k])
+               for k in METRIC_KEYS}
     for k in ("objects_seen_close", "steps_walkthrough", "matches"):
         metrics[f"walkthrough/{k}" if k != "matches" else "match/matches"] = mean_ci(
             [r[k] for r in all_rows])
