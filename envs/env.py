@@ -148,11 +148,14 @@ def reset(cfg: EnvConfig, task: Task, stage) -> State:
     return s.replace(obs=_observe(cfg, s, True))
 
 
-def _blocked(cfg: EnvConfig, state: State, xy) -> jax.Array:
-    """Whether the agent's disc at `xy` overlaps blocking geometry in its height band."""
+def _blocked(cfg: EnvConfig, state: State, xy, kinematics=None) -> jax.Array:
+    """Whether the agent's disc at `xy` overlaps blocking geometry in its height band.
+
+    `kinematics` is `(geom_xpos, geom_xmat)` of `state.qpos` when the caller has it already.
+    """
     st = _static(cfg.family)
     f = state.task.fields
-    xpos, xmat = _kinematics(cfg, f, state.qpos)
+    xpos, xmat = _kinematics(cfg, f, state.qpos) if kinematics is None else kinematics
     g = jnp.asarray(st["blockers"])
     size = f["geom_size"][g]
     half = jnp.einsum("gij,gj->gi", jnp.abs(xmat[g]), size)
@@ -207,11 +210,12 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     active = ~state.done
     interact = active & (state.stage == UNSHUFFLE)
     yaw = state.heading * (jnp.pi / 2)
+    xpos, xmat = _kinematics(cfg, f, state.qpos)  # once per step: collision and interactions
 
     # Navigation.
     ahead = state.xy + STEP * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
     ahead = jnp.round(ahead / STEP) * STEP
-    move_ok = active & (action == A.MOVE_AHEAD) & ~_blocked(cfg, state, ahead)
+    move_ok = active & (action == A.MOVE_AHEAD) & ~_blocked(cfg, state, ahead, (xpos, xmat))
     xy = jnp.where(move_ok, ahead, state.xy)
     turn = jnp.where(action == A.ROTATE_LEFT, 1, jnp.where(action == A.ROTATE_RIGHT, -1, 0))
     heading = jnp.where(active, (state.heading + turn) % 4, state.heading)
@@ -225,7 +229,6 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     pos, quat = truth.object_poses(lay, state.qpos)
     rot = truth.quat_to_mat(quat)
     half = f["obj_half"]
-    xpos, xmat = _kinematics(cfg, f, state.qpos)
     table = observe.room_table(cfg.family, f)
     og = jnp.asarray(lay.openable_geoms)
     pose = pose_of(state.xy, state.heading, state.pitch)
@@ -350,7 +353,3 @@ def batched(cfg: EnvConfig):
     r = jax.jit(jax.vmap(functools.partial(reset, cfg), in_axes=(0, 0)))
     s = jax.jit(jax.vmap(functools.partial(step, cfg)))
     return r, s
-
-
-def camera_matrix(state: State) -> jax.Array:
-    return camera_rotation(pose_of(state.xy, state.heading, state.pitch))

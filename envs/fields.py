@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import mujoco
 import numpy as np
 
 from envs import objects as ob
@@ -140,8 +139,3 @@ def _inertia(m, lay, size):
             inertia[b] = mb / 3.0 * np.array([h[1] ** 2 + h[2] ** 2, h[0] ** 2 + h[2] ** 2,
                                               h[0] ** 2 + h[1] ** 2])
     return mass, inertia
-
-
-def scene_model(family: str, f: dict) -> mujoco.MjModel:
-    """A standalone C model of one scene (same geom/body/qpos order as the template)."""
-    return mujoco.MjModel.from_xml_string(tp.template_xml(family, f))

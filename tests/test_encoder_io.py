@@ -9,21 +9,14 @@ import numpy as np
 import pytest
 
 from cavr_jax.encoder_io import EncoderCheckpointError, init_encoder, load_encoder, save_encoder
-from cavr_jax.pointnet2 import EncoderConfig, SetAbstractionConfig, encode_batch
+from cavr_jax.pointnet2 import encode_batch
 
 # When orbax fails on a damaged checkpoint, tensorstore may later call back into the asyncio
 # loop orbax has closed; Python reports that as an unraisable "Event loop is closed" in
 # whichever test runs then. It is orbax's, harmless, and not what these tests check.
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 
-TINY = EncoderConfig(
-    num_points=32,
-    sa1=SetAbstractionConfig(num_centres=8, radius=0.5, k=4, widths=(8, 8)),
-    sa2=SetAbstractionConfig(num_centres=4, radius=1.0, k=4, widths=(8,)),
-    global_widths=(16,),
-    head_widths=(16,),
-    embed_dim=8,
-)
+from tiny_encoder import TINY  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -13,21 +13,12 @@ from cavr_jax.entities import EntityConfig, extract_entities, match_entities
 from cavr_jax.features import FeatureConfig, pixel_features
 from cavr_jax.geometry import Intrinsics
 from cavr_jax.pointnet2 import (
-    EncoderConfig,
-    SetAbstractionConfig,
     encode_batch,
     init_encoder,
     resample_points,
 )
 
-TINY = EncoderConfig(
-    num_points=32,
-    sa1=SetAbstractionConfig(num_centres=8, radius=0.5, k=4, widths=(8, 8)),
-    sa2=SetAbstractionConfig(num_centres=4, radius=1.0, k=4, widths=(8,)),
-    global_widths=(16,),
-    head_widths=(16,),
-    embed_dim=8,
-)
+from tiny_encoder import TINY  # noqa: E402
 PARAMS = init_encoder(TINY, seed=0)
 ECFG = EntityConfig(max_entities=4, encoder=TINY)
 C = 256

@@ -1,10 +1,8 @@
 """The whole episode program end to end on small roomr episodes (tiny stages for CI)."""
 
-import dataclasses
 
 import jax
 import numpy as np
-import pytest
 
 from envs import env as E
 from eval import episode as EP

@@ -12,7 +12,6 @@ from hypothesis.extra import numpy as hnp
 from cavr_jax import pointnet2
 from cavr_jax.pointnet2 import (
     EncoderConfig,
-    SetAbstractionConfig,
     ball_query,
     encode,
     encode_batch,
@@ -22,14 +21,7 @@ from cavr_jax.pointnet2 import (
 )
 
 N_POINTS = 24
-TINY = EncoderConfig(
-    num_points=32,
-    sa1=SetAbstractionConfig(num_centres=8, radius=0.5, k=4, widths=(8, 8)),
-    sa2=SetAbstractionConfig(num_centres=4, radius=1.0, k=4, widths=(8,)),
-    global_widths=(16,),
-    head_widths=(16,),
-    embed_dim=8,
-)
+from tiny_encoder import TINY  # noqa: E402
 
 fps_jit = jax.jit(farthest_point_sampling, static_argnums=2)
 ball_query_jit = jax.jit(ball_query, static_argnums=(3, 4))
