@@ -190,6 +190,7 @@ def match_entities(
     mode: str = "both",
     method: str = "hungarian",
     min_weight: Array | float = -jnp.inf,
+    allowed: Array | None = None,
     **opts,
 ) -> Array:
     """Maximum-weight matching of moved to protruding entities.
@@ -200,10 +201,20 @@ def match_entities(
       mode: static weight mode, ``uniform``, ``visual``, ``geometric`` or ``both``.
       method: static, ``hungarian``, ``sinkhorn`` or ``auction``.
       min_weight: scalar (traced); pairs below it stay unmatched.
+      allowed: optional (K_m, K_p) bool; pairs outside it are never matched (the category
+        baseline allows only pairs with the same class label).
       **opts: static options of ``method`` (see ``matching.assign``).
 
     Returns:
       (K_m,) int32 protruding index of each moved entity, -1 when unmatched.
     """
     w = matching.matching_weights(moved.geo, protruding.geo, moved.vis, protruding.vis, mode)
-    return matching.assign(w, moved.valid, protruding.valid, method, min_weight, **opts)
+    if allowed is None:
+        return matching.assign(w, moved.valid, protruding.valid, method, min_weight, **opts)
+    # Forbidden pairs sit far below every allowed weight, so a maximum-weight assignment uses
+    # one only where nothing else is left; those are then dropped.
+    low = jnp.min(jnp.where(allowed, w, jnp.inf), initial=0.0) - 1e3
+    r2c = matching.assign(jnp.where(allowed, w, low), moved.valid, protruding.valid, method,
+                          min_weight, **opts)
+    ok = allowed[jnp.arange(r2c.shape[0]), jnp.maximum(r2c, 0)]
+    return jnp.where((r2c >= 0) & ok, r2c, -1)

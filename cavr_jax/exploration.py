@@ -114,9 +114,14 @@ class ExploreConfig:
 
 
 class ExploreParams(NamedTuple):
-    """Traced parameters; ``epsilon_d``: () float32 (vmap a (E,) array for a sweep)."""
+    """Traced parameters; ``epsilon_d``: () float32 (vmap a (E,) array for a sweep).
+
+    ``budget``: optional () int32 walkthrough actions of this task (RoomR gives the agent its
+    step budget); capped at the static ``ExploreConfig.budget``, which sizes the buffers.
+    """
 
     epsilon_d: Array
+    budget: Array | None = None
 
 
 def default_params(epsilon_d: float = 1.5) -> ExploreParams:
@@ -333,7 +338,7 @@ def _car_candidates(value, floor, free, d_from, eps, cfg):
     return cand, jnp.where(cand, level * _LEVEL_SCALE - d_from, -jnp.inf)
 
 
-def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool):
+def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool, budget=None):
     n_look = len(cfg.look_around)
     lx, ly = cfg.lat_shape
     eps = jnp.asarray(eps, jnp.float32)
@@ -384,7 +389,8 @@ def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool):
     action = jnp.where(
         looking, look_act, jnp.where(fix, _pitch_action(pitch, cfg.walk_pitch_idx), action)
     )
-    action = jnp.where(st.step >= cfg.budget, A.DONE, action).astype(jnp.int32)
+    limit = cfg.budget if budget is None else jnp.minimum(budget, cfg.budget)
+    action = jnp.where(st.step >= limit, A.DONE, action).astype(jnp.int32)
     new = st._replace(
         attempts=attempts,
         step=st.step + 1,
@@ -414,14 +420,14 @@ def explore_step(
     Returns:
       ``(state, action_id)``, () int32 (``DONE`` once finished, and after).
     """
-    return _walk_step(state, obs, params.epsilon_d, cfg, coverage=False)
+    return _walk_step(state, obs, params.epsilon_d, cfg, coverage=False, budget=params.budget)
 
 
 def coverage_step(
     state: AgentState, obs: dict, params: ExploreParams, cfg: ExploreConfig
 ) -> tuple[AgentState, Array]:
     """One coverage-baseline step (seeded random targets); as ``explore_step``."""
-    return _walk_step(state, obs, params.epsilon_d, cfg, coverage=True)
+    return _walk_step(state, obs, params.epsilon_d, cfg, coverage=True, budget=params.budget)
 
 
 def pending_targets(state: AgentState, params: ExploreParams, cfg: ExploreConfig) -> Array:

@@ -317,6 +317,8 @@ def tasks_from_dataset(arrays: dict, rows) -> Task:
         fields[k] = jnp.asarray(arrays[k][s], jnp.float32)
     fields["reachable"] = jnp.asarray(arrays["reachable"][s].astype(bool))
     fields["nav_budget"] = jnp.asarray(arrays["nav_budget"][rows], jnp.int32)
+    fields["explore_budget"] = jnp.asarray(arrays["explore_budget"][rows], jnp.int32)
+    fields["obj_family"] = jnp.asarray(arrays["obj_family"][s], jnp.int32)
     return Task(fields=fields, goal_qpos=jnp.asarray(arrays["goal_qpos"][s], jnp.float32),
                 start_qpos=jnp.asarray(arrays["start_qpos"][rows], jnp.float32),
                 agent_start=jnp.asarray(arrays["agent_start"][rows], jnp.int32))

@@ -49,8 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="evaluate an agent on a split (RoomR metrics)")
     _add_dataset_args(e, episodes_default=8)
-    e.add_argument("--agent", default="cavr", help="cavr (default), coverage, oracle or null "
-                   "(RoomR's do-nothing baseline)")
+    e.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, oracle "
+                   "or null (RoomR's do-nothing baseline)")
     e.add_argument("--batch", type=_nonneg_int("--batch"), default=8,
                    help="rooms per batch of the compiled episode program (default 8)")
     e.add_argument("--preset", default="quick", choices=("quick", "full"),

@@ -3,8 +3,11 @@ rearrangement, settling and the RoomR metrics, for one room (vmapped over rooms 
 
 Stages are `lax.scan`s of fixed length, so every room of a batch stays in lockstep; a room that
 is done idles under a mask. Agents: `cavr` (closer-aligned-retrace walkthrough, diff-cloud,
-entities, matching), `coverage` (the same with the coverage walkthrough), `oracle` (true
-changes handed to the same executor: the executor's ceiling).
+entities, matching), `coverage` (the same with the coverage walkthrough), `category` (CAVR,
+but entities carry a ground-truth shape-family label, optionally noisy, and only same-label
+pairs match: a stand-in for detector-based methods), `oracle` (true changes handed to the same
+executor: the executor's ceiling). Families: `roomr` (one room) and `mrmir` (apartments; the
+walkthrough budget is the task's, capped at `walk_steps`).
 """
 
 from __future__ import annotations
@@ -26,8 +29,11 @@ from envs import metrics as mt
 from envs import template as tp
 from envs import truth
 from envs.camera import CameraConfig, backproject
+from envs.objects import FAMILIES as SHAPE_FAMILIES
 
-AGENTS = ("cavr", "coverage", "oracle")
+AGENTS = ("cavr", "coverage", "category", "oracle")
+MAP_CELLS = {"roomr": 256, "mrmir": 512}  # 5 cm cells per side: 12.8 m and 25.6 m
+CATEGORY_RADIUS = 0.5  # an entity takes the label of the nearest object within this (metres)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,20 +46,25 @@ class EpisodeConfig:
     unshuffle_steps: int = 300
     rearrange_steps: int = 300
     max_goals: int = 6
-    map_cells: int = 256  # per side, 5 cm cells
+    map_cells: int = 0  # per side, 5 cm cells; 0: the family's default (MAP_CELLS)
     diff_capacity: int = 2048
     max_entities: int = 8
     match_mode: str = "both"
     match_method: str = "hungarian"
     settle_steps: int = 100
     use_encoder: bool = True
+    family: str = "roomr"
 
     def env(self) -> E.EnvConfig:
-        return E.EnvConfig("roomr", CameraConfig(resolution=self.resolution))
+        return E.EnvConfig(self.family, CameraConfig(resolution=self.resolution))
+
+    def layout(self):
+        return tp.template_model(self.family)[1]
 
     def explore(self) -> exploration.ExploreConfig:
         # Lattice cell a <-> world 0.25 (a - 1): cell centres on the simulator's lattice.
-        m = MapConfig(shape=(self.map_cells, self.map_cells), origin=(-0.275, -0.275))
+        n = self.map_cells or MAP_CELLS[self.family]
+        m = MapConfig(shape=(n, n), origin=(-0.275, -0.275))
         return exploration.ExploreConfig(
             map=m, lattice=LatticeConfig(), intr=Intrinsics(self.resolution, self.resolution),
             budget=self.walk_steps, retrace_budget=self.unshuffle_steps)
@@ -71,36 +82,37 @@ class Params(NamedTuple):
     dbscan_eps: jax.Array
     dbscan_min_samples: jax.Array
     min_weight: jax.Array
+    label_noise: jax.Array  # category baseline: probability that a label is replaced at random
 
 
 def default_params() -> Params:
     return Params(jnp.float32(1.5), jnp.float32(0.05), jnp.float32(0.1), jnp.int32(3),
-                  jnp.float32(-jnp.inf))
+                  jnp.float32(-jnp.inf), jnp.float32(0.0))
 
 
 PARAM_NAMES = Params._fields
 
 
-def _object_close(close, obs, state: E.State, cfg: EpisodeConfig):
+def _object_close(close, obs, cfg: EpisodeConfig):
     """Per-object minimum horizontal distance from which a pixel of it has been seen."""
-    lay = tp.template_model("roomr")[1]
-    geom_obj = jnp.asarray(E._static("roomr")["geom_obj"])
+    geom_obj = jnp.asarray(E._static(cfg.family)["geom_obj"])
     gid = obs["_geom_id"].reshape(-1)
     slot = jnp.where(gid >= 0, geom_obj[jnp.maximum(gid, 0)], -1)
     pts = backproject(obs["depth"], obs["pose"], cfg.env().camera).reshape(-1, 3)
     d = jnp.linalg.norm(pts[:, :2] - obs["pose"][:2], axis=-1)
-    n = lay.cap.objects
+    n = cfg.layout().cap.objects
     return close.at[jnp.where(slot >= 0, slot, n)].min(d, mode="drop")
 
 
-def _floor_seen(seen, obs, task: E.Task, cfg: EpisodeConfig):
+def _floor_seen(seen, obs, cfg: EpisodeConfig):
     """Marks the 0.25 m lattice cells in which a floor point has been seen (ground truth)."""
-    lay = tp.template_model("roomr")[1]
+    lay = cfg.layout()
     gid = obs["_geom_id"].reshape(-1)
     pts = backproject(obs["depth"], obs["pose"], cfg.env().camera).reshape(-1, 3)
     ij = jnp.round(pts[:, :2] / 0.25).astype(jnp.int32)
     n = seen.shape[0]
-    ok = (gid == lay.floor) & (ij >= 0).all(-1) & (ij < n).all(-1)
+    floors = jnp.asarray(np.atleast_1d(lay.floor))
+    ok = (gid[:, None] == floors).any(-1) & (ij >= 0).all(-1) & (ij < n).all(-1)
     ij = jnp.where(ok[:, None], ij, n)
     return seen.at[ij[:, 0], ij[:, 1]].set(True, mode="drop")
 
@@ -111,15 +123,14 @@ def _coverage(seen, task: E.Task):
 
 
 def _oracle_goals(cfg: EpisodeConfig, task: E.Task):
-    lay = tp.template_model("roomr")[1]
+    lay = cfg.layout()
     start, _ = truth.object_poses(lay, task.start_qpos)
     goal, _ = truth.object_poses(lay, task.goal_qpos)
     moved = task.fields["obj_valid"] & (jnp.linalg.norm(start - goal, axis=-1) > 1e-3)
     xs, _ = E._kinematics(cfg.env(), task.fields, task.start_qpos)
     og = jnp.asarray(lay.openable_geoms)
-    ochg = task.fields["open_valid"] & (jnp.abs(task.start_qpos[jnp.asarray(lay.openable_qpos)]
-                                                - task.goal_qpos[jnp.asarray(lay.openable_qpos)])
-                                        > 1e-6)
+    oq = jnp.asarray(lay.openable_qpos)
+    ochg = task.fields["open_valid"] & (jnp.abs(task.start_qpos[oq] - task.goal_qpos[oq]) > 1e-6)
     pick = jnp.concatenate([start, xs[og]])
     place = jnp.concatenate([goal, xs[og]])
     valid = jnp.concatenate([moved, ochg])
@@ -127,29 +138,55 @@ def _oracle_goals(cfg: EpisodeConfig, task: E.Task):
     return pick[order], place[order], valid[order]
 
 
-def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key):
-    """One episode of one room. Returns a dict of metrics and diagnostics (scalars)."""
+def category_labels(cfg: EpisodeConfig, task: E.Task, centroid, valid, qpos, noise, key):
+    """Ground-truth shape family of each entity (the nearest object's, within
+    `CATEGORY_RADIUS` of its centroid at `qpos`; -1 when none), each replaced by a uniformly
+    random family with probability `noise`."""
+    centre, _ = truth.object_poses(cfg.layout(), qpos)
+    ok = task.fields["obj_valid"]
+    d = jnp.linalg.norm(centroid[:, None, :] - centre[None], axis=-1)
+    d = jnp.where(ok[None], d, jnp.inf)
+    near = jnp.argmin(d, axis=1)
+    label = jnp.where(d.min(axis=1) <= CATEGORY_RADIUS, task.fields["obj_family"][near], -1)
+    k1, k2 = jax.random.split(key)
+    flip = jax.random.uniform(k1, label.shape) < noise
+    rand = jax.random.randint(k2, label.shape, 0, len(SHAPE_FAMILIES))
+    return jnp.where(valid, jnp.where(flip, rand, label), -1)
+
+
+def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key,
+                record: bool = False):
+    """One episode of one room. Returns a dict of metrics and diagnostics (scalars); with
+    `record` (static) also a dict of per-step records for figures (`eval.visualize`)."""
     ecfg, xcfg, dcfg = cfg.env(), cfg.explore(), cfg.diff()
     zero3 = jnp.zeros(3, jnp.float32)
-    n_obj = tp.template_model("roomr")[1].cap.objects
-    xparams = exploration.ExploreParams(params.epsilon_d)
+    lay = cfg.layout()
+    n_obj = lay.cap.objects
+    xparams = exploration.ExploreParams(params.epsilon_d, task.fields["explore_budget"])
     walk_fn = exploration.coverage_step if cfg.agent == "coverage" else exploration.explore_step
+    key_walk, key_label = jax.random.split(key)
 
     def walk_body(carry, _):
         ws, ag, close, floor = carry
         obs = ws.obs
-        close = _object_close(close, obs, ws, cfg)
-        floor = _floor_seen(floor, obs, task, cfg)
+        close = _object_close(close, obs, cfg)
+        floor = _floor_seen(floor, obs, cfg)
         ag, a = walk_fn(ag, E.agent_view(obs), xparams, xcfg)
         rec = (obs["depth"], obs["rgb"], obs["pose"])
+        if record:
+            rec = rec + ({"observation_distance": ag.map.observation_distance,
+                          "obstacle": ag.map.obstacle, "action": a, "done": ws.done},)
         return (E.step(ecfg, ws, a, zero3), ag, close, floor), rec
 
     ws = E.reset(ecfg, task, E.WALKTHROUGH)
-    ag = exploration.init_agent_state(xcfg, key)
+    ag = exploration.init_agent_state(xcfg, key_walk)
     close0 = jnp.full(n_obj, jnp.inf)
     floor0 = jnp.zeros(task.fields["reachable"].shape, bool)
-    (ws, ag, close, floor), (wd, wr, wp) = jax.lax.scan(walk_body, (ws, ag, close0, floor0),
-                                                        None, length=cfg.walk_steps + 1)
+    (ws, ag, close, floor), walk_rec = jax.lax.scan(walk_body, (ws, ag, close0, floor0),
+                                                    None, length=cfg.walk_steps + 1)
+    wd, wr, wp = walk_rec[:3]
+    # Visual features of the walkthrough frames, once per frame (not once per retrace step).
+    wf = jax.vmap(features.pixel_features)(wr)
 
     def unsh_body(carry, _):
         us, ag, cloud = carry
@@ -158,29 +195,44 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
         k = ag.align[jnp.maximum(ag.u - 1, 0)]
         kk = jnp.clip(k, 0, wd.shape[0] - 1)
         cloud = changes.update_diff_cloud(
-            cloud, wd[kk], features.pixel_features(wr[kk]), wp[kk], obs["depth"],
+            cloud, wd[kk], wf[kk], wp[kk], obs["depth"],
             features.pixel_features(obs["rgb"]), obs["pose"], k >= 0, xcfg.intr,
             params.change_threshold, dcfg)
-        return (E.step(ecfg, us, a, zero3), ag, cloud), k >= 0
+        rec = k >= 0
+        if record:
+            rec = {"aligned": k >= 0, "frame": k, "pose": obs["pose"], "rgb": obs["rgb"],
+                   "moved_count": cloud.moved.count, "protruding_count": cloud.protruding.count,
+                   "done": us.done}
+        return (E.step(ecfg, us, a, zero3), ag, cloud), rec
 
     us = E.reset(ecfg, task, E.UNSHUFFLE)
     start_state = E.final_metric_states(ecfg, us)
     ag = exploration.start_retrace(ag, xcfg)
     cloud = changes.empty_diff_cloud(dcfg)
-    (us, ag, cloud), aligned = jax.lax.scan(unsh_body, (us, ag, cloud), None,
-                                            length=cfg.unshuffle_steps + 1)
+    (us, ag, cloud), unsh_rec = jax.lax.scan(unsh_body, (us, ag, cloud), None,
+                                             length=cfg.unshuffle_steps + 1)
+    aligned = unsh_rec["aligned"] if record else unsh_rec
     unshuffle_steps = us.steps
 
     ent_cfg = entities.EntityConfig(max_entities=cfg.max_entities,
                                     use_encoder=cfg.use_encoder and encoder_params is not None)
     moved, prot = entities.cloud_entities(cloud, params.dbscan_eps, params.dbscan_min_samples,
                                           ent_cfg, encoder_params)
+    r2c = jnp.full(moved.valid.shape, -1, jnp.int32)
     if cfg.agent == "oracle":
         pick, place, valid = _oracle_goals(cfg, task)
         matches = valid.sum()
     else:
+        allowed = None
+        if cfg.agent == "category":
+            km, kp = jax.random.split(key_label)
+            lm = category_labels(cfg, task, moved.centroid, moved.valid, task.goal_qpos,
+                                 params.label_noise, km)
+            lp = category_labels(cfg, task, prot.centroid, prot.valid, task.start_qpos,
+                                 params.label_noise, kp)
+            allowed = (lm[:, None] == lp[None, :]) & (lm[:, None] >= 0)
         r2c = entities.match_entities(moved, prot, cfg.match_mode, cfg.match_method,
-                                      params.min_weight)
+                                      params.min_weight, allowed=allowed)
         ok = (r2c >= 0) & moved.valid
         # Matched pairs first; then protruding entities left unmatched (an opened drawer or
         # door shows up as protruding only): the executor tries to pick them up and opens /
@@ -201,16 +253,21 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     def rearr_body(carry, _):
         us, ag, ex = carry
         ag, ex, a, pt = executor.exec_step(ag, ex, E.agent_view(us.obs), nav_budget, xcfg)
-        return (E.step(ecfg, us, a, pt), ag, ex), None
+        rec = None
+        if record:
+            rec = {"pose": us.obs["pose"], "rgb": us.obs["rgb"], "action": a, "held": us.held,
+                   "goal": ex.goal, "done": us.done}
+        return (E.step(ecfg, us, a, pt), ag, ex), rec
 
-    (us, ag, ex), _ = jax.lax.scan(rearr_body, (us, ag, ex), None, length=cfg.rearrange_steps)
+    (us, ag, ex), rearr_rec = jax.lax.scan(rearr_body, (us, ag, ex), None,
+                                           length=cfg.rearrange_steps)
     rearrange_steps = us.steps
     us = E.settle_state(ecfg, us, cfg.settle_steps)
 
-    goal_state = truth.metric_state(tp.template_model("roomr")[1], task.fields, task.goal_qpos)
+    goal_state = truth.metric_state(lay, task.fields, task.goal_qpos)
     m = mt.compute_metrics(goal_state, start_state, E.final_metric_states(ecfg, us))
     valid_obj = task.fields["obj_valid"]
-    return {
+    out = {
         "success": m["success"], "fixed_strict": m["fixed_strict"],
         "misplaced": m["misplaced"], "energy_remaining": m["energy_remaining"],
         "start_energy": m["start_energy_total"], "end_energy": m["end_energy_total"],
@@ -226,19 +283,41 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
         "overflow_moved": cloud.moved.overflow + cloud.moved.probe_overflow,
         "overflow_protruding": cloud.protruding.overflow + cloud.protruding.probe_overflow,
     }
+    if not record:
+        return out
+    goal_c, _ = truth.object_poses(lay, task.goal_qpos)
+    start_c, _ = truth.object_poses(lay, task.start_qpos)
+    final_c, _ = truth.object_poses(lay, us.qpos)
+    trace = {
+        "walk": dict(walk_rec[3], pose=wp, rgb=wr, depth=wd), "unshuffle": unsh_rec,
+        "rearrange": rearr_rec,
+        "cloud": {"moved_xyz": cloud.moved.xyz, "moved_valid": cloud.moved.valid,
+                  "protruding_xyz": cloud.protruding.xyz,
+                  "protruding_valid": cloud.protruding.valid},
+        "entities": {"moved_centroid": moved.centroid, "moved_valid": moved.valid,
+                     "protruding_centroid": prot.centroid, "protruding_valid": prot.valid,
+                     "match": r2c},
+        "goals": {"pick": pick, "place": place, "valid": valid},
+        "truth": {"goal_centre": goal_c, "start_centre": start_c, "final_centre": final_c,
+                  "obj_valid": valid_obj, "room_rects": task.fields["room_rects"],
+                  "reachable": task.fields["reachable"]},
+        "final_map": {"observation_distance": ag.map.observation_distance,
+                      "obstacle": ag.map.obstacle},
+    }
+    return out, trace
 
 
 def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key):
     """The walkthrough stage alone (for exploration studies): ground-truth diagnostics."""
     ecfg, xcfg = cfg.env(), cfg.explore()
-    n_obj = tp.template_model("roomr")[1].cap.objects
-    xparams = exploration.ExploreParams(params.epsilon_d)
+    n_obj = cfg.layout().cap.objects
+    xparams = exploration.ExploreParams(params.epsilon_d, task.fields["explore_budget"])
     walk_fn = exploration.coverage_step if cfg.agent == "coverage" else exploration.explore_step
 
     def body(carry, _):
         ws, ag, close, floor = carry
-        close = _object_close(close, ws.obs, ws, cfg)
-        floor = _floor_seen(floor, ws.obs, task, cfg)
+        close = _object_close(close, ws.obs, cfg)
+        floor = _floor_seen(floor, ws.obs, cfg)
         ag, a = walk_fn(ag, E.agent_view(ws.obs), xparams, xcfg)
         return (E.step(ecfg, ws, a, jnp.zeros(3, jnp.float32)), ag, close, floor), None
 
@@ -267,14 +346,27 @@ def episode_program(cfg: EpisodeConfig):
 
 
 @functools.lru_cache(maxsize=None)
+def record_program(cfg: EpisodeConfig):
+    """jit(run_episode(record=True)) for one room: (params, task, encoder_params, key)."""
+    return jax.jit(functools.partial(run_episode, cfg, record=True))
+
+
+def with_param(params: Params, name: str, value) -> Params:
+    p = params._asdict()
+    p[name] = jnp.asarray(value).astype(jnp.asarray(p[name]).dtype)
+    return Params(**p)
+
+
+@functools.lru_cache(maxsize=None)
 def sweep_program(cfg: EpisodeConfig, param: str):
-    """One program over values x rooms: vmaps `run_episode` over one traced parameter too."""
-    idx = PARAM_NAMES.index(param)
+    """One program over values x rooms: vmaps `run_episode` over one traced parameter too.
+
+    (values, params, tasks, encoder_params, keys) -> dict of (V, B) arrays."""
+    if param not in PARAM_NAMES:
+        raise ValueError(f"unknown parameter {param!r}; allowed: {', '.join(PARAM_NAMES)}")
 
     def one(value, params, task, enc, key):
-        p = list(params)
-        p[idx] = value.astype(np.asarray(p[idx]).dtype)
-        return run_episode(cfg, Params(*p), task, enc, key)
+        return run_episode(cfg, with_param(params, param, value), task, enc, key)
 
     inner = jax.vmap(one, in_axes=(None, None, 0, None, 0))
     return jax.jit(jax.vmap(inner, in_axes=(0, None, None, None, None)))

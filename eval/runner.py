@@ -1,0 +1,125 @@
+"""Resumable batched runs shared by `cavr eval`, `cavr sweep` and `cavr ablate`.
+
+A run folder holds `config.json` (what was asked) and `partial/<name>_NNNNN.json` (the rows of
+each finished batch, written atomically). A rerun with the same config skips the finished
+batches, so a killed run loses at most the batch in flight and never counts an episode twice;
+the results (`episodes.csv`, `metrics.json`, ...) are assembled from the partial files at the
+end, each under a temporary name and then renamed.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import io
+import json
+import os
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from envs import env as E
+from eval.errors import UsageError
+from eval.files import write_bytes_atomic, write_json_atomic
+
+
+def claim_run_folder(out: str, config: dict) -> None:
+    """Writes `config.json`, or checks that the folder's config is the same (resume)."""
+    from eval.datasets import check_writable
+
+    path = os.path.join(out, "config.json")
+    if os.path.exists(path):
+        try:
+            with open(path) as fh:
+                old = json.load(fh)
+        except ValueError:
+            old = None
+        if old != json.loads(json.dumps(config)):
+            raise UsageError(f"Run folder '{out}' holds a run with a different config; "
+                             "choose another --out.")
+    check_writable(out)
+    write_json_atomic(path, config)
+
+
+def episode_keys(seed: int, episode_ids) -> jax.Array:
+    """One PRNG key per episode, a function of the seed and the episode id only."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.asarray(episode_ids))
+
+
+def batches_of(n: int, batch: int) -> list[list[int]]:
+    return [list(range(s, min(s + batch, n))) for s in range(0, n, batch)]
+
+
+def run_batches(program: Callable, params, arrays: dict, n: int, batch: int, seed: int,
+                enc_params, part_dir: str, rows_fn: Callable, desc: str, name: str = "batch",
+                place: Callable | None = None, batch_ids=None) -> dict:
+    """Runs `program(params, tasks, enc_params, keys)` over dataset rows 0..n-1 in batches.
+
+    Every batch has the same shape (the last one is padded with its final row, whose results
+    are dropped), so the program compiles once. `rows_fn(rows, out)` turns a batch's outputs
+    (numpy, padding removed along the rooms axis, which is the last leading axis) into result
+    rows. `place(tree)` puts the inputs on devices (sharding); `batch_ids` limits the run to
+    some batches (a host's share). Returns timing figures.
+    """
+    os.makedirs(part_dir, exist_ok=True)
+    all_batches = batches_of(n, batch)
+    ids = range(len(all_batches)) if batch_ids is None else batch_ids
+    compile_s, run_s, ran = 0.0, 0.0, 0
+    compiled = None
+    place = place or (lambda t: t)
+    for b in tqdm(list(ids), desc=desc, unit="batch"):
+        path = os.path.join(part_dir, f"{name}_{b:05d}.json")
+        if os.path.exists(path):
+            continue
+        rows = all_batches[b]
+        pad = rows + [rows[-1]] * (batch - len(rows))  # one shape for every batch
+        tasks = E.tasks_from_dataset(arrays, pad)
+        keys = episode_keys(seed, arrays["episode_id"][pad])
+        inputs = place((params, tasks, enc_params, keys))
+        if compiled is None:
+            t0 = time.perf_counter()
+            compiled = program.lower(*inputs).compile() if hasattr(program, "lower") else program
+            compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*inputs))
+        dt = time.perf_counter() - t0
+        run_s += dt
+        ran += len(rows)
+        out = {k: np.asarray(v)[..., : len(rows)] for k, v in jax.device_get(out).items()}
+        write_json_atomic(path, {"rows": rows_fn(rows, out), "seconds": dt})
+    return {"compile_s": compile_s, "run_s": run_s, "episodes_run": ran}
+
+
+def collect_rows(part_dir: str, name: str = "batch") -> list[dict]:
+    rows = []
+    for path in sorted(glob.glob(os.path.join(part_dir, f"{name}_*.json"))):
+        with open(path) as fh:
+            rows += json.load(fh)["rows"]
+    return rows
+
+
+def write_csv_atomic(path: str, rows: list[dict], columns) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore")
+    w.writeheader()
+    w.writerows(rows)
+    write_bytes_atomic(path, buf.getvalue().encode())
+
+
+def mean_ci(x, lo=0.0, hi=None, z: float = 1.96) -> dict:
+    """Mean and a normal-approximation interval (95% at z = 1.96), clipped to [lo, hi]."""
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return {"mean": None, "ci95" if z == 1.96 else "ci": None, "n": 0}
+    half = z * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else 0.0
+    a, b = x.mean() - half, x.mean() + half
+    a = a if lo is None else max(a, lo)
+    b = b if hi is None else min(b, hi)
+    return {"mean": float(x.mean()), "ci95" if z == 1.96 else "ci": [float(a), float(b)],
+            "n": int(len(x))}
