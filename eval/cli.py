@@ -63,10 +63,29 @@ def build_parser() -> argparse.ArgumentParser:
                    "checkpoint folder from train-encoder; default: the shipped one)")
     e.add_argument("--out", default="runs/eval", help="run folder (default runs/eval)")
     e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    e.add_argument("--devices", type=_nonneg_int("--devices"), default=None,
+                   help="shard each batch's rooms over the first N local devices (default: "
+                   "all; --batch must be a multiple of N)")
 
     sub.add_parser("bench", help="benchmarks: cavr bench {render,step,encoder} ... --json F")
     sub.add_parser("train-encoder", help="train the PointNet++ encoder: cavr train-encoder "
                    "--out DIR [--pairs N] [--epochs E] [--seed S]")
+    v = sub.add_parser("visualize", help="figures and a video of one episode (walkthrough "
+                       "map, diff-cloud, matched goals)")
+    v.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
+    v.add_argument("--split", default="test", help="train, val or test (default test)")
+    v.add_argument("--episode", type=int, required=True, help="episode id within the split")
+    v.add_argument("--agent", default="cavr", help="cavr (default), coverage, category or oracle")
+    v.add_argument("--preset", default="quick", choices=("quick", "full"),
+                   help="stage lengths and frame size, as in cavr eval (default quick)")
+    v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="agent parameter or episode setting, as in cavr eval")
+    v.add_argument("--encoder", default=None, help="encoder checkpoint (default: shipped)")
+    v.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+    v.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    v.add_argument("--no-video", action="store_true", help="PNG figures only")
+    v.add_argument("--out", required=True, help="output folder")
+
     r = sub.add_parser("render", help="render one episode's start view and write what checks it")
     r.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
     r.add_argument("--split", default="val", help="train, val or test (default val)")
@@ -107,6 +126,9 @@ def main(argv=None) -> int:
         if args.command == "eval":
             from eval import evaluate
             return evaluate.run(args)
+        if args.command == "visualize":
+            from eval import visualize
+            return visualize.run(args)
         if args.command == "render":
             from eval import render_cmd
             return render_cmd.run(args)

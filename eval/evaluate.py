@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from envs import metrics as mt
 from envs import truth
 from eval import episode as EP
+from eval import sharding
 from eval.datasets import get_dataset
 from eval.errors import UsageError
 from eval.files import write_json_atomic
@@ -188,9 +189,11 @@ def print_table(title: str, metrics: dict) -> None:
 def run(args) -> int:
     cfg, params, arrays, n, enc_cfg, enc_params = prepare(args, "eval")
     part_dir = os.path.join(args.out, "partial")
+    mesh = sharding.rooms_mesh(args.devices)
+    sharding.check_batch(args.batch, mesh)
     timing = run_batches(program_for(args.agent, cfg), params, arrays, n, args.batch, args.seed,
                          enc_params, part_dir, functools.partial(episode_rows, arrays),
-                         desc=f"eval {args.agent}")
+                         desc=f"eval {args.agent}", place=sharding.placer(mesh))
     all_rows = sorted(collect_rows(part_dir), key=lambda r: r["episode_id"])
     write_csv_atomic(os.path.join(args.out, "episodes.csv"), all_rows, EPISODE_COLUMNS)
     metrics = summarize(all_rows)
@@ -199,6 +202,7 @@ def run(args) -> int:
                                       if timing["run_s"] > 0 else None)
     metrics["eval/compile_s"] = timing["compile_s"]
     metrics["eval/device"] = str(jax.devices()[0].device_kind)
+    metrics["eval/devices"] = int(mesh.devices.size)
     metrics["eval/encoder"] = None if enc_cfg is None else (args.encoder or "shipped default")
     write_json_atomic(os.path.join(args.out, "metrics.json"), metrics)
     print_table(f"{args.agent} agent on {args.dataset}/{args.split}, {len(all_rows)} episodes "
