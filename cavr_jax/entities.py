@@ -198,7 +198,8 @@ def match_entities(
     Args:
       moved: the moved part's entities (rows).
       protruding: the protruding part's entities (columns).
-      mode: static weight mode, ``uniform``, ``visual``, ``geometric`` or ``both``.
+      mode: static weight mode, ``uniform``, ``visual``, ``geometric`` or ``both``, or a traced
+        int index into ``matching.MODES``.
       method: static, ``hungarian``, ``sinkhorn`` or ``auction``.
       min_weight: scalar (traced); pairs below it stay unmatched.
       allowed: optional (K_m, K_p) bool; pairs outside it are never matched (the category
@@ -208,7 +209,11 @@ def match_entities(
     Returns:
       (K_m,) int32 protruding index of each moved entity, -1 when unmatched.
     """
-    w = matching.matching_weights(moved.geo, protruding.geo, moved.vis, protruding.vis, mode)
+    if isinstance(mode, str):
+        w = matching.matching_weights(moved.geo, protruding.geo, moved.vis, protruding.vis, mode)
+    else:
+        w = matching.matching_weights_indexed(moved.geo, protruding.geo, moved.vis,
+                                              protruding.vis, mode)
     if allowed is None:
         return matching.assign(w, moved.valid, protruding.valid, method, min_weight, **opts)
     # Forbidden pairs sit far below every allowed weight, so a maximum-weight assignment uses

@@ -82,6 +82,17 @@ def matching_weights(
     return cosine_matrix(geo_m, geo_p) + cosine_matrix(vis_m, vis_p)
 
 
+def matching_weights_indexed(
+    geo_m: jax.Array, geo_p: jax.Array, vis_m: jax.Array, vis_p: jax.Array, mode_index
+) -> jax.Array:
+    """:func:`matching_weights` with a traced mode, ``MODES[mode_index]`` (an ablation over the
+    weight modes then runs as one vmapped program)."""
+    geo = cosine_matrix(geo_m, geo_p)
+    vis = cosine_matrix(vis_m, vis_p)
+    stack = jnp.stack([jnp.ones_like(geo), vis, geo, geo + vis])
+    return stack[jnp.clip(jnp.asarray(mode_index, jnp.int32), 0, len(MODES) - 1)]
+
+
 def _prepare(weights, row_valid, col_valid):
     """Masks, valid weights set to 0 elsewhere, and the valid weight range (>= tiny)."""
     w = jnp.asarray(weights, jnp.float32)

@@ -29,6 +29,29 @@ def _add_dataset_args(p, episodes_default=None):
     p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
 
 
+def _add_eval_args(e, out_default, agent=True):
+    _add_dataset_args(e, episodes_default=8)
+    if agent:
+        e.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, "
+                       "oracle or null (RoomR's do-nothing baseline)")
+    e.add_argument("--batch", type=_nonneg_int("--batch"), default=8,
+                   help="rooms per batch of the compiled episode program (default 8)")
+    e.add_argument("--preset", default="quick", choices=("quick", "full"),
+                   help="quick (default: 24x24 frames, short stages, minutes on a CPU) or "
+                   "full (32x32, RoomR budgets: 300-step walkthrough and unshuffle)")
+    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="agent parameter (epsilon_d, change_threshold, dbscan_eps, "
+                   "dbscan_min_samples, min_weight, label_noise, match_weights) or episode "
+                   "setting (e.g. resolution=32)")
+    e.add_argument("--encoder", default=None, help="encoder checkpoint (run folder or "
+                   "checkpoint folder from train-encoder; default: the shipped one)")
+    e.add_argument("--out", default=out_default, help="run folder (default %(default)s)")
+    e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    e.add_argument("--devices", type=_nonneg_int("--devices"), default=None,
+                   help="shard each batch's rooms over the first N local devices (default: "
+                   "all; --batch must be a multiple of N)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cavr", description="cavr-jax: batched two-phase room "
                                      "rearrangement (simulator, CAVR agent, evaluation).")
@@ -48,24 +71,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", default=None, help="read this dataset folder instead of generating")
 
     e = sub.add_parser("eval", help="evaluate an agent on a split (RoomR metrics)")
-    _add_dataset_args(e, episodes_default=8)
-    e.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, oracle "
-                   "or null (RoomR's do-nothing baseline)")
-    e.add_argument("--batch", type=_nonneg_int("--batch"), default=8,
-                   help="rooms per batch of the compiled episode program (default 8)")
-    e.add_argument("--preset", default="quick", choices=("quick", "full"),
-                   help="quick (default: 24x24 frames, 80-step stages, minutes on a CPU) or "
-                   "full (32x32, RoomR budgets: 300-step walkthrough and unshuffle)")
-    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="agent parameter (epsilon_d, change_threshold, dbscan_eps, "
-                   "dbscan_min_samples, min_weight) or episode setting (e.g. resolution=32)")
-    e.add_argument("--encoder", default=None, help="encoder checkpoint (run folder or "
-                   "checkpoint folder from train-encoder; default: the shipped one)")
-    e.add_argument("--out", default="runs/eval", help="run folder (default runs/eval)")
-    e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
-    e.add_argument("--devices", type=_nonneg_int("--devices"), default=None,
-                   help="shard each batch's rooms over the first N local devices (default: "
-                   "all; --batch must be a multiple of N)")
+    _add_eval_args(e, "runs/eval")
+
+    w = sub.add_parser("sweep", help="one traced agent parameter over several values, as one "
+                       "vectorised program (sweep.csv, sweep.png)")
+    w.add_argument("--param", required=True, help="epsilon_d, change_threshold, dbscan_eps, "
+                   "dbscan_min_samples, min_weight, label_noise or match_weights")
+    w.add_argument("--values", required=True, help="comma-separated values, e.g. 1,1.5,2,3")
+    _add_eval_args(w, "runs/sweep")
+
+    b = sub.add_parser("ablate", help="exploration x matching-weight ablation (the paper's "
+                       "Table 3) on the same episodes; ablation.md")
+    _add_eval_args(b, "runs/ablate", agent=False)
 
     sub.add_parser("bench", help="benchmarks: cavr bench {render,step,encoder} ... --json F")
     sub.add_parser("train-encoder", help="train the PointNet++ encoder: cavr train-encoder "
@@ -126,6 +143,12 @@ def main(argv=None) -> int:
         if args.command == "eval":
             from eval import evaluate
             return evaluate.run(args)
+        if args.command == "sweep":
+            from eval import sweep
+            return sweep.run(args)
+        if args.command == "ablate":
+            from eval import ablate
+            return ablate.run(args)
         if args.command == "visualize":
             from eval import visualize
             return visualize.run(args)

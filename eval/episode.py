@@ -23,6 +23,7 @@ import numpy as np
 from cavr_jax import changes, entities, executor, exploration, features
 from cavr_jax.geometry import Intrinsics
 from cavr_jax.mapping import MapConfig
+from cavr_jax.matching import MODES as MATCH_MODES
 from cavr_jax.planning import LatticeConfig
 from envs import env as E
 from envs import metrics as mt
@@ -49,11 +50,19 @@ class EpisodeConfig:
     map_cells: int = 0  # per side, 5 cm cells; 0: the family's default (MAP_CELLS)
     diff_capacity: int = 2048
     max_entities: int = 8
-    match_mode: str = "both"
     match_method: str = "hungarian"
     settle_steps: int = 100
     use_encoder: bool = True
     family: str = "roomr"
+
+    def __post_init__(self):
+        from cavr_jax.matching import METHODS
+
+        for name, value, allowed in (("agent", self.agent, AGENTS),
+                                     ("family", self.family, tuple(MAP_CELLS)),
+                                     ("match_method", self.match_method, METHODS)):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got '{value}'")
 
     def env(self) -> E.EnvConfig:
         return E.EnvConfig(self.family, CameraConfig(resolution=self.resolution))
@@ -83,14 +92,16 @@ class Params(NamedTuple):
     dbscan_min_samples: jax.Array
     min_weight: jax.Array
     label_noise: jax.Array  # category baseline: probability that a label is replaced at random
+    match_weights: jax.Array  # index into cavr_jax.matching.MODES: uniform, visual, geometric, both
 
 
 def default_params() -> Params:
     return Params(jnp.float32(1.5), jnp.float32(0.05), jnp.float32(0.1), jnp.int32(3),
-                  jnp.float32(-jnp.inf), jnp.float32(0.0))
+                  jnp.float32(-jnp.inf), jnp.float32(0.0), jnp.int32(MATCH_MODES.index("both")))
 
 
 PARAM_NAMES = Params._fields
+INT_PARAMS = ("dbscan_min_samples", "match_weights")
 
 
 def _object_close(close, obs, cfg: EpisodeConfig):
@@ -231,7 +242,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
             lp = category_labels(cfg, task, prot.centroid, prot.valid, task.start_qpos,
                                  params.label_noise, kp)
             allowed = (lm[:, None] == lp[None, :]) & (lm[:, None] >= 0)
-        r2c = entities.match_entities(moved, prot, cfg.match_mode, cfg.match_method,
+        r2c = entities.match_entities(moved, prot, params.match_weights, cfg.match_method,
                                       params.min_weight, allowed=allowed)
         ok = (r2c >= 0) & moved.valid
         # Matched pairs first; then protruding entities left unmatched (an opened drawer or

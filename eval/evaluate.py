@@ -49,6 +49,34 @@ PRESETS = {
 QUICK = PRESETS[("roomr", "quick")]
 
 
+# Allowed ranges of the traced parameters: (low, high, low inclusive).
+PARAM_RANGES = {"epsilon_d": (0.0, None, False), "change_threshold": (0.0, None, True),
+                "dbscan_eps": (0.0, None, False), "dbscan_min_samples": (1, None, True),
+                "min_weight": (None, None, True), "label_noise": (0.0, 1.0, True),
+                "match_weights": (0, len(EP.MATCH_MODES) - 1, True)}
+
+
+def parse_param_value(key: str, text: str, flag: str = "--set"):
+    """One traced parameter's value from text (match_weights also takes a mode name)."""
+    text = text.strip()
+    if key == "match_weights" and text in EP.MATCH_MODES:
+        return EP.MATCH_MODES.index(text)
+    kind = int if key in EP.INT_PARAMS else float
+    try:
+        v = kind(text)
+    except ValueError:
+        what = "an integer" if kind is int else "a number"
+        if key == "match_weights":
+            what = f"one of {', '.join(EP.MATCH_MODES)} (or 0-{len(EP.MATCH_MODES) - 1})"
+        raise UsageError(f"{flag} {key} needs {what}, got '{text}'.") from None
+    lo, hi, inclusive = PARAM_RANGES[key]
+    if (lo is not None and (v < lo or (v == lo and not inclusive))) or \
+            (hi is not None and v > hi) or (kind is float and v != v):
+        rng = f"{'>=' if inclusive else '>'} {lo}" if hi is None else f"between {lo} and {hi}"
+        raise UsageError(f"{flag} {key} must be {rng}, got {text}.")
+    return v
+
+
 def parse_sets(items) -> tuple[dict, dict]:
     """--set key=value pairs -> (traced params, static config overrides)."""
     params, static = {}, {}
@@ -58,10 +86,7 @@ def parse_sets(items) -> tuple[dict, dict]:
             raise UsageError(f"--set expects key=value, got '{item}'.")
         key, value = item.split("=", 1)
         if key in EP.PARAM_NAMES:
-            try:
-                params[key] = float(value) if key != "dbscan_min_samples" else int(value)
-            except ValueError:
-                raise UsageError(f"--set {key} needs a number, got '{value}'.") from None
+            params[key] = parse_param_value(key, value)
         elif key in fields and key not in ("agent", "family"):
             kind = type(getattr(EP.EpisodeConfig(), key))
             try:
@@ -69,6 +94,8 @@ def parse_sets(items) -> tuple[dict, dict]:
                     kind(value)
             except ValueError:
                 raise UsageError(f"--set {key} needs a {kind.__name__}, got '{value}'.") from None
+            if kind is int and static[key] <= 0:
+                raise UsageError(f"--set {key} must be a positive integer, got {value}.")
         else:
             known = ", ".join(list(EP.PARAM_NAMES) + [k for k in fields
                                                       if k not in ("agent", "family")])

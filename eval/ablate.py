@@ -1,0 +1,101 @@
+"""`cavr ablate`: the paper's Table 3 on the same episodes.
+
+Exploration {closer-aligned-retrace (`cavr`), coverage} x matching weights {uniform, visual,
+geometric, both}. The weight mode is a traced parameter (`match_weights`), so each exploration
+policy is one compiled program vmapped over the four modes (`eval.sweep`). Writes
+`episodes.csv` (one row per exploration, weights and episode), `ablation.csv`, `ablation.md`
+(a Markdown table of means with 95% confidence intervals) and `metrics.json`. Resumable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+
+from eval import episode as EP
+from eval import evaluate as EV
+from eval import sharding
+from eval import sweep as SW
+from eval.errors import UsageError
+from eval.files import write_bytes_atomic, write_json_atomic
+from eval.runner import collect_rows, run_batches, write_csv_atomic
+
+EXPLORATION = {"cavr": "closer-aligned-retrace", "coverage": "coverage"}
+WEIGHTS = tuple(range(len(EP.MATCH_MODES)))
+
+
+def _fmt(m: dict, digits: int = 3) -> str:
+    if m["mean"] is None:
+        return "n/a"
+    lo, hi = m["ci95"]
+    return f"{m['mean']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def markdown(table: list[dict], n: int) -> str:
+    head = ("| exploration | matching weights | Success | Fixed Strict | Energy Remaining | "
+            "Misplaced |\n|---|---|---|---|---|---|\n")
+    body = "".join(f"| {r['exploration']} | {r['matching']} | "
+                   + " | ".join(_fmt(r["metrics"][f"unshuffle/{k}"]) for k in EV.METRIC_KEYS)
+                   + " |\n" for r in table)
+    return (head + body + f"\n{n} episodes per row, the same episodes in every row; "
+            "mean [95% confidence interval].\n")
+
+
+def run(args) -> int:
+    if any(s.split("=", 1)[0] == "match_weights" for s in args.set):
+        raise UsageError("--set match_weights conflicts with the ablation, which runs every "
+                         "matching-weight mode.")
+    args.agent = "cavr"
+    cfg, params, arrays, n, enc_cfg, enc_params = EV.prepare(
+        args, "ablate", extra={"exploration": list(EXPLORATION), "matching": EP.MATCH_MODES})
+    mesh = sharding.rooms_mesh(args.devices)
+    sharding.check_batch(args.batch, mesh)
+    pv = (jnp.asarray(WEIGHTS, jnp.int32), params)
+    part_dir = os.path.join(args.out, "partial")
+    timings = {}
+    for agent in EXPLORATION:
+        acfg = dataclasses.replace(cfg, agent=agent)
+        rows_fn = functools.partial(SW.sweep_rows, arrays, "match_weights", list(WEIGHTS))
+
+        def tagged(rows, out, agent=agent, rows_fn=rows_fn):
+            return [dict(r, exploration=agent) for r in rows_fn(rows, out)]
+
+        timings[agent] = run_batches(SW.packed_sweep_program(acfg, "match_weights"), pv,
+                                     arrays, n, args.batch, args.seed, enc_params, part_dir,
+                                     tagged, desc=f"ablate {EXPLORATION[agent]}", name=agent,
+                                     place=sharding.placer(mesh))
+    rows, table = [], []
+    for agent in EXPLORATION:
+        mine = collect_rows(part_dir, name=agent)
+        rows += sorted(mine, key=lambda r: (r["match_weights"], r["episode_id"]))
+        for w in WEIGHTS:
+            sel = [r for r in mine if r["match_weights"] == w]
+            table.append({"exploration": EXPLORATION[agent], "matching": EP.MATCH_MODES[w],
+                          "metrics": EV.summarize(sel)})
+    for r in rows:
+        r["match_weights"] = EP.MATCH_MODES[r["match_weights"]]
+    write_csv_atomic(os.path.join(args.out, "episodes.csv"), rows,
+                     ("exploration", "match_weights") + EV.EPISODE_COLUMNS)
+    flat = [{"exploration": t["exploration"], "matching": t["matching"],
+             **{f"{k}_{s}": v for k in EV.METRIC_KEYS
+                for s, v in zip(("mean", "ci95_low", "ci95_high"),
+                                [t["metrics"][f"unshuffle/{k}"]["mean"]]
+                                + list(t["metrics"][f"unshuffle/{k}"]["ci95"] or (None, None)))}}
+            for t in table]
+    write_csv_atomic(os.path.join(args.out, "ablation.csv"), flat, list(flat[0]))
+    md = markdown(table, n)
+    write_bytes_atomic(os.path.join(args.out, "ablation.md"), md.encode())
+    run_s = sum(t["run_s"] for t in timings.values())
+    ran = sum(t["episodes_run"] for t in timings.values()) * len(WEIGHTS)
+    write_json_atomic(os.path.join(args.out, "metrics.json"), {
+        "ablation": table, "eval/episodes": n,
+        "eval/compile_s": sum(t["compile_s"] for t in timings.values()),
+        "eval/value_episodes_per_s": ran / run_s if run_s > 0 else None,
+        "eval/device": str(jax.devices()[0].device_kind), "eval/devices": int(mesh.devices.size)})
+    print(f"ablation on {args.dataset}/{args.split}, {n} episodes -> {args.out}\n")
+    print(md)
+    return 0
