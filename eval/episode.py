@@ -196,8 +196,6 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     (ws, ag, close, floor), walk_rec = jax.lax.scan(walk_body, (ws, ag, close0, floor0),
                                                     None, length=cfg.walk_steps + 1)
     wd, wr, wp = walk_rec[:3]
-    # Visual features of the walkthrough frames, once per frame (not once per retrace step).
-    wf = jax.vmap(features.pixel_features)(wr)
 
     def unsh_body(carry, _):
         us, ag, cloud = carry
@@ -206,7 +204,9 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
         k = ag.align[jnp.maximum(ag.u - 1, 0)]
         kk = jnp.clip(k, 0, wd.shape[0] - 1)
         cloud = changes.update_diff_cloud(
-            cloud, wd[kk], wf[kk], wp[kk], obs["depth"],
+            # features of the aligned walkthrough frame, computed here rather than stored for
+            # every frame: (T_w, H, W, F) float32 would be the largest buffer of the episode
+            cloud, wd[kk], features.pixel_features(wr[kk]), wp[kk], obs["depth"],
             features.pixel_features(obs["rgb"]), obs["pose"], k >= 0, xcfg.intr,
             params.change_threshold, dcfg)
         rec = k >= 0
