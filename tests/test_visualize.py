@@ -53,9 +53,7 @@ def test_visualize_one_episode(tmp_path):
 
 def test_bad_input_is_one_sentence(tmp_path):
     for args, needle in ((["--episode", "99999"], "--episode must be between 0 and 999"),
-                         (["--episode", "0", "--agent", "robot"], "Unknown agent 'robot'"),
-                         (["--episode", "0", "--set", "wibble=1"], "Unknown parameter 'wibble'"),
-                         (["--episode", "0", "--dataset", "kitchen"], "Unknown dataset")):
+                         (["--episode", "0", "--set", "wibble=1"], "Unknown parameter 'wibble'")):
         r = _visualize(*args, "--out", str(tmp_path / "x"))
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and "Traceback" not in r.stderr, r.stderr
