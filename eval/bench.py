@@ -1,5 +1,8 @@
 """`cavr bench ...`: benchmarks that print and write JSON (never tests).
 
+`cavr bench episode|sweep ...` time the compiled episode and sweep programs per device count
+(`eval.bench_episode`).
+
 `cavr bench render --batch B --resolution R [--json PATH]` renders the `roomr` template (a
 generated scene, rooms differing in configuration and camera pose) with the fused fast path
 and with the vmapped `mjx.ray` reference in the same run, and reports frames/s and the ratio.
@@ -56,7 +59,12 @@ def main(argv) -> int:
     t.add_argument("--reps", type=int, default=5)
     t.add_argument("--skip-ref", action="store_true")
     t.add_argument("--json", default=None, help="also write the record here")
+    from eval import bench_episode
+    bench_episode.add_parsers(sub)
     a = p.parse_args(argv)
+    if a.what in ("episode", "sweep"):
+        bench_episode.run(a)
+        return 0
     if a.batch <= 0 or a.resolution <= 0:
         from eval.errors import UsageError
         raise UsageError(f"--batch and --resolution must be positive, got {a.batch} and "

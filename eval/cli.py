@@ -84,7 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "Table 3) on the same episodes; ablation.md")
     _add_eval_args(b, "runs/ablate", agent=False)
 
-    sub.add_parser("bench", help="benchmarks: cavr bench {render,step,encoder} ... --json F")
+    sub.add_parser("bench", help="benchmarks: cavr bench {render,step,episode,sweep,encoder} "
+                   "... --json F")
+    sub.add_parser("merge", help="merge per-host run folders by episode id: cavr merge --out "
+                   "DIR FOLDER ...")
     sub.add_parser("train-encoder", help="train the PointNet++ encoder: cavr train-encoder "
                    "--out DIR [--pairs N] [--epochs E] [--seed S]")
     v = sub.add_parser("visualize", help="figures and a video of one episode (walkthrough "
@@ -124,6 +127,9 @@ def main(argv=None) -> int:
     if argv[:2] == ["bench", "encoder"]:
         from train import bench_encoder
         return bench_encoder.main(argv[2:])
+    if argv[:1] == ["merge"]:
+        from eval import multihost
+        return multihost.main(argv)
     if argv[:1] == ["bench"]:
         from eval import bench
         try:
@@ -141,6 +147,8 @@ def main(argv=None) -> int:
             from eval import commands
             return commands.dataset_stats(args)
         if args.command == "eval":
+            from eval import multihost
+            multihost.initialize_from_env()  # before anything touches a JAX backend
             from eval import evaluate
             return evaluate.run(args)
         if args.command == "sweep":

@@ -16,7 +16,9 @@ def cache_dir() -> str:
 def check_writable(folder: str) -> None:
     """Fails early (OSError) when `folder` cannot be created or written."""
     os.makedirs(folder, exist_ok=True)
-    probe = os.path.join(folder, ".cavr-write-probe")
+    from eval.files import temp_name
+
+    probe = temp_name(os.path.join(folder, ".cavr-write-probe"))
     with open(probe, "w") as fh:
         fh.write("")
     os.remove(probe)

@@ -20,11 +20,11 @@ import jax.numpy as jnp
 from envs import metrics as mt
 from envs import truth
 from eval import episode as EP
-from eval import sharding
+from eval import multihost, sharding
 from eval.datasets import get_dataset
 from eval.errors import UsageError
 from eval.files import write_json_atomic
-from eval.runner import (claim_run_folder, collect_rows, mean_ci, run_batches,
+from eval.runner import (batches_of, claim_run_folder, collect_rows, mean_ci, run_batches,
                          write_csv_atomic)
 
 AGENTS = EP.AGENTS + ("null",)
@@ -216,11 +216,19 @@ def print_table(title: str, metrics: dict) -> None:
 def run(args) -> int:
     cfg, params, arrays, n, enc_cfg, enc_params = prepare(args, "eval")
     part_dir = os.path.join(args.out, "partial")
-    mesh = sharding.rooms_mesh(args.devices)
+    mesh = sharding.rooms_mesh(sharding.devices_for(args.batch, args.devices))
     sharding.check_batch(args.batch, mesh)
-    timing = run_batches(program_for(args.agent, cfg), params, arrays, n, args.batch, args.seed,
-                         enc_params, part_dir, functools.partial(episode_rows, arrays),
-                         desc=f"eval {args.agent}", place=sharding.placer(mesh))
+    program = program_for(args.agent, cfg)
+    if mesh.devices.size > 1:
+        program = sharding.per_device(program, mesh)  # no collectives between devices
+    pidx, pcount = multihost.initialize_from_env()
+    num_batches = len(batches_of(n, args.batch))
+    timing = run_batches(program, params, arrays, n, args.batch, args.seed, enc_params,
+                         part_dir, functools.partial(episode_rows, arrays),
+                         desc=f"eval {args.agent}", place=sharding.placer(mesh),
+                         batch_ids=multihost.host_batches(num_batches, pidx, pcount))
+    if not multihost.should_assemble(part_dir, num_batches, pidx, pcount):
+        return 0
     all_rows = sorted(collect_rows(part_dir), key=lambda r: r["episode_id"])
     write_csv_atomic(os.path.join(args.out, "episodes.csv"), all_rows, EPISODE_COLUMNS)
     metrics = summarize(all_rows)

@@ -4,10 +4,17 @@ from __future__ import annotations
 
 import json
 import os
+import socket
+
+
+def temp_name(path: str) -> str:
+    """A temporary name next to `path`, unique per host and process (hosts may share a run
+    folder)."""
+    return f"{path}.{socket.gethostname()}-{os.getpid()}.tmp"
 
 
 def write_bytes_atomic(path: str, payload: bytes) -> None:
-    tmp = f"{path}.tmp"
+    tmp = temp_name(path)
     with open(tmp, "wb") as fh:
         fh.write(payload)
     os.replace(tmp, path)

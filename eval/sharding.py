@@ -32,6 +32,14 @@ def rooms_mesh(devices: int | None = None) -> Mesh:
     return Mesh(np.asarray(avail[:n]), (AXIS,))
 
 
+def devices_for(batch: int, devices: int | None) -> int:
+    """`devices` if given, else the most local devices that divide `batch` evenly."""
+    if devices is not None:
+        return devices
+    n = jax.local_device_count()
+    return max(d for d in range(1, n + 1) if batch % d == 0)
+
+
 def check_batch(batch: int, mesh: Mesh) -> None:
     n = mesh.devices.size
     if batch % n:
@@ -54,3 +62,103 @@ def placer(mesh: Mesh, rooms_axis_of_params: bool = False):
                 put_rooms(keys))
 
     return place
+
+
+def sweep_placer(mesh: Mesh, shard_values: bool = False):
+    """place((values, params, tasks, encoder_params, keys)) -> the same, on `mesh`, for
+    `episode.sweep_program` (values vmapped outside, rooms inside).
+
+    By default the rooms (tasks and keys, leading axis) are split over the mesh and the values
+    replicated; with `shard_values` the values are split and the rooms replicated (then the
+    number of values must be a multiple of the devices). Outputs are (V, B) either way."""
+    rep = NamedSharding(mesh, P())
+    split = NamedSharding(mesh, P(AXIS))
+    if shard_values:
+        n = mesh.devices.size
+        put_room, put_val = rep, split
+    else:
+        n, put_room, put_val = None, split, rep
+
+    def place(inputs):
+        values, params, tasks, enc, keys = inputs
+        if n is not None and len(values) % n:
+            raise UsageError(f"{len(values)} sweep values cannot be split over {n} devices; "
+                             "give a multiple of the device count or shard the rooms.")
+        put = lambda s: (lambda t: jax.device_put(t, s))  # noqa: E731
+        return (jax.device_put(values, put_val), jax.tree.map(put(rep), params),
+                jax.tree.map(put(put_room), tasks),
+                None if enc is None else jax.tree.map(put(rep), enc),
+                jax.device_put(keys, put_room))
+
+    return place
+
+
+def mesh_devices(out) -> set:
+    """The devices an output tree's arrays live on (for checking that a run was sharded)."""
+    devs = set()
+    for leaf in jax.tree.leaves(out):
+        devs |= set(leaf.sharding.device_set)
+    return devs
+
+
+def peak_bytes(devices) -> int | None:
+    """Largest `peak_bytes_in_use` over `devices` (None where the backend keeps no stats,
+    e.g. the CPU). The peak is since process start: a later, smaller run on the same device
+    does not lower it."""
+    peaks = []
+    for d in devices:
+        try:
+            stats = d.memory_stats()
+        except Exception:  # noqa: BLE001 - backends without allocator stats
+            stats = None
+        if stats and "peak_bytes_in_use" in stats:
+            peaks.append(int(stats["peak_bytes_in_use"]))
+    return max(peaks) if peaks else None
+
+
+class _PerDevice:
+    """`jit(shard_map(program))` that first traces `program` once without a mesh (see
+    `per_device`); has the jitted function's `__call__` and `lower`."""
+
+    def __init__(self, program, mesh: Mesh, sweep: bool):
+        if sweep:
+            in_specs, out_specs = (P(), P(), P(AXIS), P(), P(AXIS)), P(None, AXIS)
+        else:
+            in_specs, out_specs = (P(), P(AXIS), P(), P(AXIS)), P(AXIS)
+        self.program, self.mesh, self.warm = program, mesh, False
+        self.fn = jax.jit(jax.shard_map(program, mesh=mesh, in_specs=in_specs,
+                                        out_specs=out_specs, check_vma=False))
+
+    def _warm_up(self, args) -> None:
+        # Trace-time caches (e.g. the MJX template, built under ensure_compile_time_eval on
+        # first use) must not be filled inside the shard_map trace: arrays made there carry
+        # the mesh and then clash with the manual axes. One mesh-less abstract trace fills
+        # them first.
+        if not self.warm:
+            structs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), args)
+            jax.eval_shape(self.program, *structs)
+            self.warm = True
+
+    def lower(self, *args):
+        self._warm_up(args)
+        return self.fn.lower(*args)
+
+    def __call__(self, *args):
+        self._warm_up(args)
+        return self.fn(*args)
+
+
+def per_device(program, mesh: Mesh, sweep: bool = False) -> _PerDevice:
+    """The program run independently on each device of `mesh` (`jax.shard_map`): each device
+    vmaps over its own rooms, and nothing is communicated.
+
+    Under plain `jit` with sharded inputs (what `placer` alone gives), XLA's SPMD partitioner
+    splits the rooms too, but it inserts collectives: an all-reduce per iteration of every
+    vmapped `while_loop` (the loop runs until the rooms of *all* devices are done) and
+    all-gathers around `top_k` (MJX collision, the encoder's sampling), where each device then
+    works on every room. Here each device's loops stop with its own rooms and `top_k` stays
+    local; per room the arithmetic is the same (bitwise equal results on the CPU). `program`
+    is `episode_program(cfg)` (or any function of its signature); with `sweep`,
+    `sweep_program(cfg, param)`. Inputs placed with `placer` / `sweep_placer(mesh)` (rooms
+    split), outputs sharded along the rooms axis."""
+    return _PerDevice(program, mesh, sweep)

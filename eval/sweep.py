@@ -119,7 +119,7 @@ def run(args) -> int:
                          "--values only.")
     cfg, params, arrays, n, enc_cfg, enc_params = EV.prepare(
         args, "sweep", extra={"param": args.param, "values": values})
-    mesh = sharding.rooms_mesh(args.devices)
+    mesh = sharding.rooms_mesh(sharding.devices_for(args.batch, args.devices))
     sharding.check_batch(args.batch, mesh)
     dtype = jnp.asarray(getattr(params, args.param)).dtype
     pv = (jnp.asarray(values, dtype), params)

@@ -1,6 +1,13 @@
 import os
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# One persistent XLA compilation cache for the session (the CLI tests run subprocesses that
+# compile the same episode programs; a cache hit turns a minute of compiling into seconds).
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="cavr-xla-cache-"))
+# Tests run tiny episodes, where XLA's optimisation passes cost far more than they save: the
+# tiny episode program compiles in about half the time and gives identical results.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -248,3 +248,24 @@ def test_encoder_flag_requires_params():
         extract_entities(jnp.zeros((8, 3)), jnp.zeros((8, 2)), jnp.zeros(8, bool), 0.1, 2, ECFG)
     with pytest.raises(ValueError):
         EntityConfig(max_entities=0)
+
+
+def test_allowed_pairs_restrict_the_matching():
+    """The category baseline's mask: a forbidden pair is never matched, even when it is the
+    heaviest; the allowed ones are matched as without the mask."""
+    k = ECFG.max_entities
+    cent = jnp.zeros((k, 3))
+    vis = jnp.eye(k, 8)
+    ent = entities.Entities(centroid=cent, count=jnp.ones(k, jnp.int32), vis=vis,
+                            geo=jnp.zeros((k, 4)), valid=jnp.arange(k) < 3,
+                            dropped=jnp.int32(0), labels=jnp.full(4, -1, jnp.int32))
+    free = match_entities(ent, ent, "visual")
+    np.testing.assert_array_equal(np.asarray(free)[:3], [0, 1, 2])
+    allowed = np.ones((k, k), bool)
+    allowed[0, 0] = False  # 0 may not take its twin
+    out = np.asarray(match_entities(ent, ent, "visual", allowed=jnp.asarray(allowed)))
+    assert out[0] != 0
+    assert all(allowed[r, c] for r, c in enumerate(out[:3]) if c >= 0)
+    assert np.all(out[3:] == -1)
+    none = np.asarray(match_entities(ent, ent, 3, allowed=jnp.zeros((k, k), bool)))
+    assert np.all(none == -1)

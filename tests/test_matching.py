@@ -200,3 +200,13 @@ def test_unknown_names_raise():
         assign(w, jnp.ones(2, bool), jnp.ones(2, bool), method="auction", iters=3)
     with pytest.raises(ValueError, match="colour.*uniform, visual, geometric, both"):
         matching_weights(w, w, w, w, "colour")
+
+
+def test_indexed_weight_modes_equal_static_modes(rng):
+    from cavr_jax.matching import MODES, matching_weights, matching_weights_indexed
+
+    gm, gp = rng.normal(size=(3, 5)), rng.normal(size=(4, 5))
+    vm, vp = rng.normal(size=(3, 6)), rng.normal(size=(4, 6))
+    for i, mode in enumerate(MODES):
+        np.testing.assert_allclose(matching_weights_indexed(gm, gp, vm, vp, i),
+                                   matching_weights(gm, gp, vm, vp, mode), rtol=1e-6)

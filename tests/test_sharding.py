@@ -1,0 +1,249 @@
+"""Rooms sharded over devices (`cavr eval --devices N`) and the multi-host helpers.
+
+The device count of the CPU backend must be fixed before JAX initialises, so the sharded runs
+are subprocesses with XLA_FLAGS=--xla_force_host_platform_device_count=4. They share a JAX
+compilation cache (under pytest's session temp folder, so `tests/test_bench_episode.py` and a
+later check reuse compiled programs); the 1- and 4-device programs differ, so each is compiled.
+"""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from eval import multihost
+from eval.errors import UsageError
+
+TINY = ("--episodes", "4", "--batch", "4", "--set", "resolution=16", "--set", "walk_steps=30",
+        "--set", "unshuffle_steps=30", "--set", "rearrange_steps=60", "--set", "settle_steps=20",
+        "--set", "diff_capacity=512")
+
+
+@pytest.fixture(scope="session")
+def env4(tmp_path_factory):
+    """Environment of a subprocess with 4 virtual CPU devices and a shared compile cache."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.getbasetemp() / "jax-cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    for k in multihost.ENV_VARS + (multihost.AUTO_VAR,):
+        env.pop(k, None)
+    return env
+
+
+def _eval_cmd(*args):
+    return [sys.executable, "-m", "eval.cli", "eval", *args]
+
+
+def _eval(env, *args):
+    return subprocess.run(_eval_cmd(*args), capture_output=True, text=True, env=env)
+
+
+def _both(env, args1, args4):
+    """Runs two `cavr eval`s at once (the compiles dominate; the CPU has two cores)."""
+    procs = [subprocess.Popen(_eval_cmd(*a), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=env) for a in (args1, args4)]
+    outs = [p.communicate() for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err
+
+
+def test_sharded_eval_equals_single_device(tmp_path, env4):
+    d1, d4 = tmp_path / "d1", tmp_path / "d4"
+    _both(env4, TINY + ("--devices", "1", "--out", str(d1)),
+          TINY + ("--devices", "4", "--out", str(d4)))
+    # Bitwise: the same text, not just close numbers (one room per device vs four on one
+    # device gives the same floats on the CPU backend).
+    assert (d1 / "episodes.csv").read_text() == (d4 / "episodes.csv").read_text()
+    m1 = json.loads((d1 / "metrics.json").read_text())
+    m4 = json.loads((d4 / "metrics.json").read_text())
+    assert m1["eval/devices"] == 1 and m4["eval/devices"] == 4
+    with open(d4 / "episodes.csv") as fh:
+        assert [int(r["episode_id"]) for r in csv.DictReader(fh)] == [0, 1, 2, 3]
+
+    # The program's outputs really live on 4 devices (a cache hit for the program above), and
+    # `sharding.per_device` (shard_map: no collectives) gives the same rows.
+    script = textwrap.dedent(f"""
+        import json, numpy as np
+        from eval import evaluate as ev, episode as EP, sharding
+        from eval.bench_episode import collectives
+        from eval.cli import build_parser
+        from eval.runner import episode_keys
+        from envs import env as E
+        args = build_parser().parse_args({list(_eval_cmd(*TINY, "--out", str(tmp_path / "x"))
+                                               [3:])!r})
+        cfg, params, arrays, n, _, enc = ev.prepare(args, "eval")
+        mesh = sharding.rooms_mesh(4)
+        inputs = sharding.placer(mesh)((params, E.tasks_from_dataset(arrays, [0, 1, 2, 3]),
+                                        enc, episode_keys(0, arrays["episode_id"][:4])))
+        res = {{}}
+        for name, prog in (("auto", EP.episode_program(cfg)),
+                           ("per_device", sharding.per_device(EP.episode_program(cfg), mesh))):
+            compiled = prog.lower(*inputs).compile()
+            out = compiled(*inputs)
+            res[name] = {{"devices": len(sharding.mesh_devices(out)),
+                         "shards": len(out["success"].addressable_shards),
+                         "collectives": sum(collectives(compiled).values()),
+                         "rows": ev.episode_rows(arrays, [0, 1, 2, 3],
+                                                 {{k: np.asarray(v) for k, v in out.items()}})}}
+        res["inputs"] = len(inputs[1].start_qpos.sharding.device_set)
+        print(json.dumps(res))
+    """)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env4)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["inputs"] == 4
+    with open(d1 / "episodes.csv") as fh:
+        want = list(csv.DictReader(fh))
+    for name in ("auto", "per_device"):
+        assert got[name]["devices"] == 4 and got[name]["shards"] == 4, name
+        exact = [json.dumps({k: float(v) for k, v in row.items()}) for row in got[name]["rows"]]
+        assert exact == [json.dumps({k: float(v) for k, v in row.items()}) for row in want], name
+    assert got["per_device"]["collectives"] == 0
+
+
+def test_null_agent_sharded_and_bad_device_counts(tmp_path, env4):
+    base = ("--agent", "null", "--episodes", "8", "--batch", "4")
+    _both(env4, base + ("--devices", "1", "--out", str(tmp_path / "n1")),
+          base + ("--devices", "4", "--out", str(tmp_path / "n4")))
+    assert (tmp_path / "n1" / "episodes.csv").read_text() == \
+        (tmp_path / "n4" / "episodes.csv").read_text()
+    for args, needle in ((("--devices", "5"), "--devices must be between 1 and 4"),
+                         (("--batch", "6", "--devices", "4"), "must be a multiple of the 4")):
+        r = _eval(env4, "--agent", "null", "--episodes", "4", "--batch", "4", *args,
+                  "--out", str(tmp_path / f"bad{args[1]}"))
+        assert r.returncode == 2, r.stderr
+        assert needle in r.stderr and "Traceback" not in r.stderr
+        line = [x for x in r.stderr.splitlines() if x.startswith("cavr eval:")]
+        assert len(line) == 1 and line[0].count(". ") == 0 and line[0].endswith(".")
+
+
+# --- multi-host helpers (no real processes) ------------------------------------------------
+
+def test_host_batches_partition():
+    for nb in (0, 1, 5, 12, 13):
+        for k in (1, 2, 3, 8):
+            shares = [multihost.host_batches(nb, p, k) for p in range(k)]
+            flat = sorted(b for s in shares for b in s)
+            assert flat == list(range(nb))  # complete and disjoint
+            assert max(map(len, shares)) - min(map(len, shares)) <= 1
+    with pytest.raises(UsageError):
+        multihost.host_batches(4, 2, 2)
+
+
+def test_initialize_from_env():
+    calls = []
+    init = lambda **kw: calls.append(kw)  # noqa: E731
+    assert multihost.initialize_from_env({}, init) == (0, 1) and not calls
+    with pytest.raises(UsageError, match="JAX_PROCESS_ID"):
+        multihost.initialize_from_env({"JAX_COORDINATOR_ADDRESS": "h:1",
+                                       "JAX_NUM_PROCESSES": "2"}, init)
+    with pytest.raises(UsageError, match="0..1"):
+        multihost.initialize_from_env({"JAX_COORDINATOR_ADDRESS": "h:1",
+                                       "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "2"}, init)
+    multihost._initialized.clear()
+    try:
+        got = multihost.initialize_from_env({"JAX_COORDINATOR_ADDRESS": "h0:1234",
+                                             "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"},
+                                            init)
+    finally:
+        multihost._initialized.clear()
+    assert got == (1, 2)
+    assert calls == [{"coordinator_address": "h0:1234", "num_processes": 2, "process_id": 1}]
+
+
+def _host_run(out, process_index, process_count, extra=()):
+    """What a host of a multi-host `cavr eval` does: claim the folder, run its batches."""
+    import functools
+
+    from eval import evaluate as ev
+    from eval.cli import build_parser
+    from eval.runner import batches_of, run_batches
+
+    args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8", "--batch",
+                                      "2", "--out", str(out), *extra])
+    cfg, params, arrays, n, _, enc = ev.prepare(args, "eval")
+    ids = multihost.host_batches(len(batches_of(n, args.batch)), process_index, process_count)
+    run_batches(ev.program_for("null", cfg), params, arrays, n, args.batch, args.seed, enc,
+                os.path.join(str(out), "partial"), functools.partial(ev.episode_rows, arrays),
+                desc="host", batch_ids=ids)
+    return ids
+
+
+def test_merge_runs_equals_single_run(tmp_path, env4):
+    assert _host_run(tmp_path / "h0", 0, 2) == [0, 2]
+    assert _host_run(tmp_path / "h1", 1, 2) == [1, 3]
+    assert multihost.missing_batches(str(tmp_path / "h0" / "partial"), 4) == [1, 3]
+    summary = multihost.merge_runs([tmp_path / "h0", tmp_path / "h1"], str(tmp_path / "all"))
+    assert summary["batches"] == [0, 1, 2, 3] and summary["episodes"] == 8
+    single = ("--agent", "null", "--episodes", "8", "--batch", "2")
+    r = _eval(env4, *single, "--out", str(tmp_path / "all"), "--devices", "1")  # assembles
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "all" / "metrics.json").read_text())["eval/compile_s"] == 0
+    r = _eval(env4, *single, "--out", str(tmp_path / "one"), "--devices", "2")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "all" / "episodes.csv").read_text() == \
+        (tmp_path / "one" / "episodes.csv").read_text()
+    # merging again (the target included) is idempotent
+    multihost.merge_runs([tmp_path / "h0", tmp_path / "h1"], str(tmp_path / "all"))
+
+    # refusals: another config; an episode with other results
+    _host_run(tmp_path / "other", 0, 1, ("--seed", "1"))
+    with pytest.raises(UsageError, match="different configs") as err:
+        multihost.merge_runs([tmp_path / "h0", tmp_path / "other"], str(tmp_path / "m2"))
+    assert "seed" in str(err.value)
+    part = tmp_path / "h1" / "partial" / "batch_00001.json"
+    rec = json.loads(part.read_text())
+    rec["rows"][0]["success"] = 1.0 - rec["rows"][0]["success"]
+    part.write_text(json.dumps(rec))
+    with pytest.raises(UsageError, match="different results"):
+        multihost.merge_runs([tmp_path / "h1", tmp_path / "all"], str(tmp_path / "m3"))
+    r = subprocess.run([sys.executable, "-m", "eval.multihost", "merge", "--out",
+                        str(tmp_path / "m4"), str(tmp_path / "h0"), str(tmp_path / "other")],
+                       capture_output=True, text=True, env=env4)
+    assert r.returncode == 2 and "different configs" in r.stderr and "Traceback" not in r.stderr
+
+
+HOST_SCRIPT = textwrap.dedent("""
+    import functools, os, sys, time
+    from eval import multihost
+    pidx, pcount = multihost.initialize_from_env()  # before anything touches a backend
+    # eval.files / eval.datasets use fixed temporary and probe names, which race when two
+    # hosts claim one folder at the same instant: stagger the claims.
+    time.sleep(3 * pidx)
+    from eval import evaluate as ev, sharding
+    from eval.cli import build_parser
+    from eval.runner import batches_of, run_batches
+    args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8",
+                                      "--batch", "2", "--out", sys.argv[1]])
+    cfg, params, arrays, n, _, enc = ev.prepare(args, "eval")
+    part, nb = os.path.join(args.out, "partial"), len(batches_of(n, args.batch))
+    run_batches(ev.program_for("null", cfg), params, arrays, n, args.batch, args.seed, enc,
+                part, functools.partial(ev.episode_rows, arrays), desc="host",
+                place=sharding.placer(sharding.rooms_mesh(None)),
+                batch_ids=multihost.host_batches(nb, pidx, pcount))
+    print("ASSEMBLE" if multihost.should_assemble(part, nb, pidx, pcount) else "SKIP", pidx)
+""")
+
+
+def test_two_real_processes_share_a_folder(tmp_path, env4):
+    """Two local processes through jax.distributed (2 CPU devices each), one shared folder:
+    each runs its batches, the barrier holds, process 0 alone assembles."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(env4, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2")
+    procs = [subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(tmp_path / "run")],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=dict(env, JAX_PROCESS_ID=str(i))) for i in (0, 1)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [e for _, e in outs]
+    assert outs[0][0].split()[-2:] == ["ASSEMBLE", "0"] and outs[1][0].split()[-2:] == ["SKIP", "1"]
+    assert multihost.missing_batches(str(tmp_path / "run" / "partial"), 4) == []

@@ -1,0 +1,126 @@
+"""`cavr sweep`, `cavr ablate`, the category baseline and mrmir episodes (tiny stages)."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+TINY = ["--set", "resolution=16", "--set", "walk_steps=30", "--set", "unshuffle_steps=30",
+        "--set", "rearrange_steps=60", "--set", "settle_steps=20", "--set", "diff_capacity=512"]
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "eval.cli", *args], capture_output=True,
+                          text=True)
+
+
+def _csv(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def _one_sentence(r):
+    lines = [x for x in r.stderr.splitlines() if x.strip() and "warp" not in x]
+    return r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr
+
+
+def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path):
+    sw = tmp_path / "sweep"
+    r = _cli("sweep", "--param", "epsilon_d", "--values", "1.5,3", "--episodes", "2",
+             "--batch", "2", *TINY, "--out", str(sw))
+    assert r.returncode == 0, r.stderr
+    summary = _csv(sw / "sweep.csv")
+    assert [row["epsilon_d"] for row in summary] == ["1.5", "3"]
+    rows = _csv(sw / "sweep_episodes.csv")
+    assert len(rows) == 4 and (sw / "sweep.png").stat().st_size > 10_000
+    metrics = json.loads((sw / "metrics.json").read_text())
+    for v in ("1.5", "3"):
+        sel = [x for x in rows if float(x["epsilon_d"]) == float(v)]
+        mean = np.mean([float(x["success"]) for x in sel])
+        assert abs(metrics["sweep/by_value"][v]["unshuffle/success"]["mean"] - mean) < 1e-9
+        assert abs(float(next(s for s in summary if s["epsilon_d"] == v)["success"]) - mean) < 1e-9
+    # The value axis is vmapped inside the one program: value 3 gives what `cavr eval` gives.
+    outs = []
+    for name in ("eval_a", "eval_b"):
+        r = _cli("eval", "--set", "epsilon_d=3", "--episodes", "2", "--batch", "2", *TINY,
+                 "--out", str(tmp_path / name))
+        assert r.returncode == 0, r.stderr
+        outs.append((tmp_path / name / "episodes.csv").read_text())
+    assert outs[0] == outs[1]  # same seed twice: identical episodes.csv
+    ev = _csv(tmp_path / "eval_a" / "episodes.csv")
+    sel = [x for x in rows if float(x["epsilon_d"]) == 3.0]
+    for a, b in zip(ev, sel):
+        assert a["episode_id"] == b["episode_id"]
+        for k in ("success", "fixed_strict", "steps_walkthrough", "matches"):
+            assert float(a[k]) == float(b[k]), k
+        for k in ("energy_remaining", "coverage", "objects_seen_close"):
+            assert abs(float(a[k]) - float(b[k])) < 1e-4, k
+
+
+def test_sweep_and_ablate_bad_input(tmp_path):
+    out = str(tmp_path / "x")
+    for args, needle in ((["--param", "speed", "--values", "1"], "Unknown parameter 'speed'"),
+                         (["--param", "epsilon_d", "--values", "1,far"], "needs a number"),
+                         (["--param", "epsilon_d", "--values", "1,1"], "twice"),
+                         (["--param", "epsilon_d", "--values", "-1"], "must be > 0"),
+                         (["--param", "match_weights", "--values", "both,shiny"], "one of"),
+                         (["--param", "epsilon_d", "--values", "1", "--agent", "null"], "null")):
+        r = _cli("sweep", *args, "--out", out)
+        assert _one_sentence(r) and needle in r.stderr, (args, r.stderr)
+    r = _cli("ablate", "--set", "match_weights=visual", "--out", out)
+    assert _one_sentence(r) and "conflicts" in r.stderr
+    r = _cli("eval", "--dataset", "mrmir", "--set", "resolution=0", "--out", out)
+    assert _one_sentence(r) and "positive" in r.stderr
+
+
+def test_ablation_table_has_every_cell(tmp_path):
+    out = tmp_path / "ablate"
+    r = _cli("ablate", "--episodes", "1", "--batch", "1", *TINY, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    md = (out / "ablation.md").read_text()
+    body = [x for x in md.splitlines() if x.startswith("| closer") or x.startswith("| coverage")]
+    assert len(body) == 8
+    rows = _csv(out / "episodes.csv")
+    assert {(x["exploration"], x["match_weights"]) for x in rows} == {
+        (e, w) for e in ("cavr", "coverage") for w in ("uniform", "visual", "geometric", "both")}
+
+
+def test_mrmir_episode_runs_end_to_end(tmp_path):
+    out = tmp_path / "mrmir"
+    r = _cli("eval", "--dataset", "mrmir", "--agent", "oracle", "--episodes", "1", "--batch",
+             "1", *TINY, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    (row,) = _csv(out / "episodes.csv")
+    assert 0.0 <= float(row["success"]) <= 1.0
+    assert float(row["end_energy"]) <= float(row["start_energy"]) + 1e-6
+    assert json.loads((out / "config.json").read_text())["episode_config"]["family"] == "mrmir"
+
+
+def test_category_labels_are_the_nearest_objects_family(roomr_small):
+    from envs import env as E
+    from envs import truth
+    from eval import episode as EP
+
+    arrays, _ = roomr_small
+    cfg = EP.EpisodeConfig(agent="category")
+    task = jax.tree.map(lambda x: x[0], E.tasks_from_dataset(arrays, [0]))
+    centre, _ = truth.object_poses(cfg.layout(), task.goal_qpos)
+    ok = np.asarray(task.fields["obj_valid"])
+    fam = np.asarray(task.fields["obj_family"])
+    far = jnp.full((2, 3), 100.0)
+    cent = jnp.concatenate([centre[ok][:4] + 0.05, far])
+    valid = jnp.ones(cent.shape[0], bool)
+    key = jax.random.PRNGKey(0)
+    lab = np.asarray(EP.category_labels(cfg, task, cent, valid, task.goal_qpos, 0.0, key))
+    np.testing.assert_array_equal(lab[:4], fam[ok][:4])
+    np.testing.assert_array_equal(lab[4:], [-1, -1])
+    noisy = np.asarray(EP.category_labels(cfg, task, jnp.tile(cent[:1], (200, 1)),
+                                          jnp.ones(200, bool), task.goal_qpos, 1.0, key))
+    assert noisy.min() >= 0 and len(set(noisy.tolist())) > 10  # uniformly redrawn
+    off = np.asarray(EP.category_labels(cfg, task, cent, jnp.zeros(cent.shape[0], bool),
+                                        task.goal_qpos, 0.0, key))
+    assert np.all(off == -1)
