@@ -21,7 +21,8 @@ def _csv(path):
 
 def test_main_job_quick_default_solves_some_episodes(tmp_path):
     out = tmp_path / "run"
-    r = _eval("--out", str(out))  # the README's `cavr eval`, with its quick default
+    # the README's `cavr eval`, with its quick default (and XLA's optimisations, as a user has)
+    r = _eval("--out", str(out), env=dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="0"))
     assert r.returncode == 0, r.stderr
     rows = _csv(out / "episodes.csv")
     metrics = json.loads((out / "metrics.json").read_text())
