@@ -14,6 +14,7 @@ import io
 import json
 import multiprocessing
 import os
+import socket
 import zipfile
 
 import numpy as np
@@ -224,7 +225,8 @@ def write(out_dir: str, arrays: dict, manifest: dict) -> None:
     for name, payload in (("episodes.npz", data),
                           ("manifest.json", (json.dumps(manifest, indent=2, sort_keys=True)
                                              + "\n").encode())):
-        tmp = os.path.join(out_dir, f".{name}.tmp")
+        # unique per host and process: several processes may fill one cache entry at once
+        tmp = os.path.join(out_dir, f".{name}.{socket.gethostname()}-{os.getpid()}.tmp")
         with open(tmp, "wb") as fh:
             fh.write(payload)
         os.replace(tmp, os.path.join(out_dir, name))

@@ -46,7 +46,6 @@ PRESETS = {
     ("mrmir", "full"): {"walk_steps": 800, "unshuffle_steps": 800, "rearrange_steps": 600,
                         "diff_capacity": 4096},
 }
-QUICK = PRESETS[("roomr", "quick")]
 
 
 # Allowed ranges of the traced parameters: (low, high, low inclusive).

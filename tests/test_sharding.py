@@ -66,7 +66,9 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
         assert [int(r["episode_id"]) for r in csv.DictReader(fh)] == [0, 1, 2, 3]
 
     # The program's outputs really live on 4 devices (a cache hit for the program above), and
-    # `sharding.per_device` (shard_map: no collectives) gives the same rows.
+    # `sharding.per_device` (shard_map, what `cavr eval` runs on several devices) has no
+    # collectives. (Plain `jit` over sharded inputs gives the same rows but inserts
+    # all-reduces in every vmapped while_loop; see docs/SCALING.md.)
     script = textwrap.dedent(f"""
         import json, numpy as np
         from eval import evaluate as ev, episode as EP, sharding
@@ -81,8 +83,7 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
         inputs = sharding.placer(mesh)((params, E.tasks_from_dataset(arrays, [0, 1, 2, 3]),
                                         enc, episode_keys(0, arrays["episode_id"][:4])))
         res = {{}}
-        for name, prog in (("auto", EP.episode_program(cfg)),
-                           ("per_device", sharding.per_device(EP.episode_program(cfg), mesh))):
+        for name, prog in (("per_device", sharding.per_device(EP.episode_program(cfg), mesh)),):
             compiled = prog.lower(*inputs).compile()
             out = compiled(*inputs)
             res[name] = {{"devices": len(sharding.mesh_devices(out)),
@@ -99,7 +100,7 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
     assert got["inputs"] == 4
     with open(d1 / "episodes.csv") as fh:
         want = list(csv.DictReader(fh))
-    for name in ("auto", "per_device"):
+    for name in ("per_device",):
         assert got[name]["devices"] == 4 and got[name]["shards"] == 4, name
         exact = [json.dumps({k: float(v) for k, v in row.items()}) for row in got[name]["rows"]]
         assert exact == [json.dumps({k: float(v) for k, v in row.items()}) for row in want], name

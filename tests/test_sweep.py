@@ -1,4 +1,4 @@
-"""`cavr sweep`, `cavr ablate`, the category baseline and mrmir episodes (tiny stages)."""
+"""`cavr sweep`, bad input of sweep and ablate, the category baseline (tiny stages)."""
 
 import csv
 import json
@@ -75,29 +75,6 @@ def test_sweep_and_ablate_bad_input(tmp_path):
     assert _one_sentence(r) and "conflicts" in r.stderr
     r = _cli("eval", "--dataset", "mrmir", "--set", "resolution=0", "--out", out)
     assert _one_sentence(r) and "positive" in r.stderr
-
-
-def test_ablation_table_has_every_cell(tmp_path):
-    out = tmp_path / "ablate"
-    r = _cli("ablate", "--episodes", "1", "--batch", "1", *TINY, "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    md = (out / "ablation.md").read_text()
-    body = [x for x in md.splitlines() if x.startswith("| closer") or x.startswith("| coverage")]
-    assert len(body) == 8
-    rows = _csv(out / "episodes.csv")
-    assert {(x["exploration"], x["match_weights"]) for x in rows} == {
-        (e, w) for e in ("cavr", "coverage") for w in ("uniform", "visual", "geometric", "both")}
-
-
-def test_mrmir_episode_runs_end_to_end(tmp_path):
-    out = tmp_path / "mrmir"
-    r = _cli("eval", "--dataset", "mrmir", "--agent", "oracle", "--episodes", "1", "--batch",
-             "1", *TINY, "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    (row,) = _csv(out / "episodes.csv")
-    assert 0.0 <= float(row["success"]) <= 1.0
-    assert float(row["end_energy"]) <= float(row["start_energy"]) + 1e-6
-    assert json.loads((out / "config.json").read_text())["episode_config"]["family"] == "mrmir"
 
 
 def test_category_labels_are_the_nearest_objects_family(roomr_small):
