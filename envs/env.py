@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from mujoco import mjx
+from envs.quiet_mjx import mjx
 
 from envs import actions as A
 from envs import mjx_model, observe

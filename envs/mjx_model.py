@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from envs.quiet_mjx import mjx
 
 from envs import template as tp
 

@@ -15,7 +15,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
+from envs.quiet_mjx import mjx
 
 from envs import mjx_model
 from envs import template as tp

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+from envs.quiet_mjx import mjx
 
 from envs.camera import CameraConfig, ray_directions_world
 

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from envs.quiet_mjx import mjx
 
 from envs.camera import CameraConfig
 from envs.render import geom_table_from_model, render_batch

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
+from envs.quiet_mjx import mjx
 
 from envs.camera import CameraConfig, backproject, camera_rotation, ray_directions_world
 from envs.render import geom_table_from_model, raycast, render, render_batch
