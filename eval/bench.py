@@ -44,7 +44,7 @@ def roomr_scene(batch: int, seed: int = 0) -> bench_render.BenchScene:
 def main(argv) -> int:
     import argparse
 
-    p = argparse.ArgumentParser(prog="cavr bench")
+    p = __import__("eval.cli", fromlist=["Parser"]).Parser(prog="cavr bench")
     sub = p.add_subparsers(dest="what", required=True)
     r = sub.add_parser("render", help="frames/s of the fast path and the mjx.ray reference")
     r.add_argument("--batch", type=int, default=64)

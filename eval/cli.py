@@ -3,10 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 
 from eval.errors import UsageError
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with a one-sentence error (no usage dump): `cavr eval: --episodes must ...`."""
+
+    def error(self, message):
+        m = re.match(r"argument (\S+): (.*)", message)
+        if m:  # our own type errors already name the flag
+            flag = m.group(1).split("/")[0]
+            message = m.group(2) if flag in m.group(2) else f"{flag}: {m.group(2)}"
+        self.exit(2, f"{self.prog}: {message[0].upper()}{message[1:].rstrip('.')}. "
+                     f"See '{self.prog} --help'.\n")
 
 
 def _nonneg_int(name):
@@ -49,11 +62,11 @@ def _add_eval_args(e, out_default, agent=True):
     e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
     e.add_argument("--devices", type=_nonneg_int("--devices"), default=None,
                    help="shard each batch's rooms over the first N local devices (default: "
-                   "all; --batch must be a multiple of N)")
+                   "the most devices that divide --batch)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cavr", description="cavr-jax: batched two-phase room "
+    parser = Parser(prog="cavr", description="cavr-jax: batched two-phase room "
                                      "rearrangement (simulator, CAVR agent, evaluation).")
     sub = parser.add_subparsers(dest="command", required=True)
 

@@ -200,7 +200,7 @@ def merge_runs(folders, out: str, name: str = "batch") -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="cavr merge",
+    p = __import__("eval.cli", fromlist=["Parser"]).Parser(prog="cavr",
                                 description="merge per-host run folders by episode id")
     sub = p.add_subparsers(dest="what", required=True)
     m = sub.add_parser("merge", help="merge run folders' partial files into --out")
