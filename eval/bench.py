@@ -42,7 +42,6 @@ def roomr_scene(batch: int, seed: int = 0) -> bench_render.BenchScene:
 
 
 def main(argv) -> int:
-    import argparse
 
     p = __import__("eval.cli", fromlist=["Parser"]).Parser(prog="cavr bench")
     sub = p.add_subparsers(dest="what", required=True)

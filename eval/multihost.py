@@ -21,7 +21,6 @@ where `should_assemble(part_dir, num_batches, p, k)` is true.
 
 from __future__ import annotations
 
-import argparse
 import glob
 import json
 import os
