@@ -52,8 +52,7 @@ def run(args) -> int:
     args.agent = "cavr"
     cfg, params, arrays, n, enc_cfg, enc_params = EV.prepare(
         args, "ablate", extra={"exploration": list(EXPLORATION), "matching": EP.MATCH_MODES})
-    mesh = sharding.rooms_mesh(sharding.devices_for(args.batch, args.devices))
-    sharding.check_batch(args.batch, mesh)
+    mesh = sharding.batch_mesh(args.batch, args.devices)
     pv = (jnp.asarray(WEIGHTS, jnp.int32), params)
     part_dir = os.path.join(args.out, "partial")
     timings = {}

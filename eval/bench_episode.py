@@ -167,6 +167,15 @@ def _memory(compiled, mesh, fresh, rooms_per_device: int) -> dict:
     return rec
 
 
+def _compile_and_time(prog, inputs_of, host, reps: int):
+    """(compiled, compile seconds, repetition times, median) of `prog` on the host batches."""
+    t0 = time.perf_counter()
+    compiled = prog.lower(*inputs_of(host[0])).compile()
+    compile_s = time.perf_counter() - t0
+    times = _time_runs(compiled, inputs_of, host, reps)
+    return compiled, compile_s, times, statistics.median(times)
+
+
 def _partitioned(program, mesh, partition: str, sweep: bool):
     return sharding.per_device(program, mesh, sweep) if partition == "shard_map" else program
 
@@ -196,11 +205,7 @@ def bench_episode(a) -> dict:
         place = sharding.placer(mesh)
         prog = _partitioned(EP.episode_program(cfg), mesh, a.partition, sweep=False)
         inputs_of = lambda b, place=place: place((params, b[1], enc, b[2]))  # noqa: E731
-        t0 = time.perf_counter()
-        compiled = prog.lower(*inputs_of(host[0])).compile()
-        compile_s = time.perf_counter() - t0
-        times = _time_runs(compiled, inputs_of, host, a.reps)
-        med = statistics.median(times)
+        compiled, compile_s, times, med = _compile_and_time(prog, inputs_of, host, a.reps)
         fresh = [d for d in mesh.devices.flat if d.id not in seen]
         seen |= {d.id for d in mesh.devices.flat}
         rec["runs"][str(n)] = {"devices": n, "episodes_per_s": a.episodes / med,
@@ -223,14 +228,9 @@ def bench_episode(a) -> dict:
 def bench_sweep(a) -> dict:
     from eval import episode as EP
 
-    if a.param not in EP.PARAM_NAMES:
-        raise UsageError(f"Unknown parameter '{a.param}'; allowed: {', '.join(EP.PARAM_NAMES)}.")
-    try:
-        values = [float(v) for v in a.values.split(",") if v.strip()]
-    except ValueError:
-        raise UsageError(f"--values expects comma-separated numbers, got '{a.values}'.") from None
-    if not values:
-        raise UsageError("--values needs at least one value.")
+    from eval.sweep import parse_values
+
+    values = parse_values(a.param, a.values)
     counts = device_counts(a.devices)
     for n in counts:
         if a.shard == "values" and len(values) % n:
@@ -240,7 +240,7 @@ def bench_sweep(a) -> dict:
     cfg, params, params_over, enc, host = _setup(a)
     rec = _record(a, "sweep", cfg, params_over)
     rec.update(param=a.param, values=values, shard=a.shard)
-    vals = jnp.asarray(values, jnp.float32)
+    vals = jnp.asarray(values, jnp.asarray(getattr(params, a.param)).dtype)
     if a.partition == "shard_map" and a.shard == "values":
         raise UsageError("--partition shard_map splits the rooms; use it with --shard rooms.")
     seen, v = set(), len(values)
@@ -250,11 +250,7 @@ def bench_sweep(a) -> dict:
         prog = _partitioned(EP.sweep_program(cfg, a.param), mesh, a.partition, sweep=True)
         ref_prog = _partitioned(EP.episode_program(cfg), mesh, a.partition, sweep=False)
         inputs_of = lambda b, place=place: place((vals, params, b[1], enc, b[2]))  # noqa: E731
-        t0 = time.perf_counter()
-        compiled = prog.lower(*inputs_of(host[0])).compile()
-        compile_s = time.perf_counter() - t0
-        times = _time_runs(compiled, inputs_of, host, a.reps)
-        med = statistics.median(times)
+        compiled, compile_s, times, med = _compile_and_time(prog, inputs_of, host, a.reps)
         fresh = [d for d in mesh.devices.flat if d.id not in seen]
         seen |= {d.id for d in mesh.devices.flat}
         per_dev = a.batch * v // n

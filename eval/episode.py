@@ -104,28 +104,24 @@ PARAM_NAMES = Params._fields
 INT_PARAMS = ("dbscan_min_samples", "match_weights")
 
 
-def _object_close(close, obs, cfg: EpisodeConfig):
-    """Per-object minimum horizontal distance from which a pixel of it has been seen."""
-    geom_obj = jnp.asarray(E._static(cfg.family)["geom_obj"])
-    gid = obs["_geom_id"].reshape(-1)
-    slot = jnp.where(gid >= 0, geom_obj[jnp.maximum(gid, 0)], -1)
-    pts = backproject(obs["depth"], obs["pose"], cfg.env().camera).reshape(-1, 3)
-    d = jnp.linalg.norm(pts[:, :2] - obs["pose"][:2], axis=-1)
-    n = cfg.layout().cap.objects
-    return close.at[jnp.where(slot >= 0, slot, n)].min(d, mode="drop")
+def _walkthrough_truth(close, seen, obs, cfg: EpisodeConfig):
+    """Ground-truth walkthrough diagnostics of one frame (its pixels back-projected once).
 
-
-def _floor_seen(seen, obs, cfg: EpisodeConfig):
-    """Marks the 0.25 m lattice cells in which a floor point has been seen (ground truth)."""
+    `close`: per-object minimum horizontal distance from which a pixel of it has been seen;
+    `seen`: the 0.25 m lattice cells in which a floor point has been seen."""
     lay = cfg.layout()
     gid = obs["_geom_id"].reshape(-1)
     pts = backproject(obs["depth"], obs["pose"], cfg.env().camera).reshape(-1, 3)
+    geom_obj = jnp.asarray(E._static(cfg.family)["geom_obj"])
+    slot = jnp.where(gid >= 0, geom_obj[jnp.maximum(gid, 0)], -1)
+    d = jnp.linalg.norm(pts[:, :2] - obs["pose"][:2], axis=-1)
+    close = close.at[jnp.where(slot >= 0, slot, lay.cap.objects)].min(d, mode="drop")
     ij = jnp.round(pts[:, :2] / 0.25).astype(jnp.int32)
     n = seen.shape[0]
     floors = jnp.asarray(np.atleast_1d(lay.floor))
     ok = (gid[:, None] == floors).any(-1) & (ij >= 0).all(-1) & (ij < n).all(-1)
     ij = jnp.where(ok[:, None], ij, n)
-    return seen.at[ij[:, 0], ij[:, 1]].set(True, mode="drop")
+    return close, seen.at[ij[:, 0], ij[:, 1]].set(True, mode="drop")
 
 
 def _coverage(seen, task: E.Task):
@@ -180,8 +176,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     def walk_body(carry, _):
         ws, ag, close, floor = carry
         obs = ws.obs
-        close = _object_close(close, obs, cfg)
-        floor = _floor_seen(floor, obs, cfg)
+        close, floor = _walkthrough_truth(close, floor, obs, cfg)
         ag, a = walk_fn(ag, E.agent_view(obs), xparams, xcfg)
         rec = (obs["depth"], obs["rgb"], obs["pose"])
         if record:
@@ -327,8 +322,7 @@ def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key):
 
     def body(carry, _):
         ws, ag, close, floor = carry
-        close = _object_close(close, ws.obs, cfg)
-        floor = _floor_seen(floor, ws.obs, cfg)
+        close, floor = _walkthrough_truth(close, floor, ws.obs, cfg)
         ag, a = walk_fn(ag, E.agent_view(ws.obs), xparams, xcfg)
         return (E.step(ecfg, ws, a, jnp.zeros(3, jnp.float32)), ag, close, floor), None
 

@@ -215,8 +215,7 @@ def print_table(title: str, metrics: dict) -> None:
 def run(args) -> int:
     cfg, params, arrays, n, enc_cfg, enc_params = prepare(args, "eval")
     part_dir = os.path.join(args.out, "partial")
-    mesh = sharding.rooms_mesh(sharding.devices_for(args.batch, args.devices))
-    sharding.check_batch(args.batch, mesh)
+    mesh = sharding.batch_mesh(args.batch, args.devices)
     program = program_for(args.agent, cfg)
     if mesh.devices.size > 1:
         program = sharding.per_device(program, mesh)  # no collectives between devices

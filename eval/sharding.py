@@ -40,6 +40,13 @@ def devices_for(batch: int, devices: int | None) -> int:
     return max(d for d in range(1, n + 1) if batch % d == 0)
 
 
+def batch_mesh(batch: int, devices: int | None) -> Mesh:
+    """The `rooms` mesh a run of `batch` rooms per call uses (`devices_for`), checked."""
+    mesh = rooms_mesh(devices_for(batch, devices))
+    check_batch(batch, mesh)
+    return mesh
+
+
 def check_batch(batch: int, mesh: Mesh) -> None:
     n = mesh.devices.size
     if batch % n:

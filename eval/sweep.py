@@ -69,10 +69,10 @@ def summary_rows(param: str, values, rows: list[dict]) -> list[dict]:
         row = {param: value_label(param, v), "episodes": len(sel)}
         for k in SWEEP_METRICS:
             hi = EV.METRIC_UPPER.get(k, 1.0)
-            m68 = mean_ci([r[k] for r in sel], 0.0, hi, z=Z68)
+            m68 = mean_ci([r[k] for r in sel], 0.0, hi, z=Z68, key="ci68")
             m95 = mean_ci([r[k] for r in sel], 0.0, hi)
             row[k] = m68["mean"]
-            row[f"{k}_ci68_low"], row[f"{k}_ci68_high"] = m68["ci"] or (None, None)
+            row[f"{k}_ci68_low"], row[f"{k}_ci68_high"] = m68["ci68"] or (None, None)
             row[f"{k}_ci95_low"], row[f"{k}_ci95_high"] = m95["ci95"] or (None, None)
         out.append(row)
     return out
@@ -87,12 +87,11 @@ def plot(param: str, values, summary: list[dict], path: str, title: str) -> None
     cats = param == "match_weights"
     x = np.arange(len(values)) if cats else np.asarray(values, float)
     fig, axes = plt.subplots(2, 3, figsize=(12, 6.5))
+    def column(name):
+        return np.array([np.nan if r[name] is None else r[name] for r in summary], float)
+
     for ax, k in zip(axes.ravel(), SWEEP_METRICS):
-        y = np.array([np.nan if r[k] is None else r[k] for r in summary], float)
-        lo = np.array([np.nan if r[f"{k}_ci68_low"] is None else r[f"{k}_ci68_low"]
-                       for r in summary], float)
-        hi = np.array([np.nan if r[f"{k}_ci68_high"] is None else r[f"{k}_ci68_high"]
-                       for r in summary], float)
+        y, lo, hi = column(k), column(f"{k}_ci68_low"), column(f"{k}_ci68_high")
         ax.fill_between(x, lo, hi, alpha=0.25, label="68% CI")
         ax.plot(x, y, "o-")
         ax.set_title(LABELS[k])
@@ -119,8 +118,7 @@ def run(args) -> int:
                          "--values only.")
     cfg, params, arrays, n, enc_cfg, enc_params = EV.prepare(
         args, "sweep", extra={"param": args.param, "values": values})
-    mesh = sharding.rooms_mesh(sharding.devices_for(args.batch, args.devices))
-    sharding.check_batch(args.batch, mesh)
+    mesh = sharding.batch_mesh(args.batch, args.devices)
     dtype = jnp.asarray(getattr(params, args.param)).dtype
     pv = (jnp.asarray(values, dtype), params)
     part_dir = os.path.join(args.out, "partial")
