@@ -1,41 +1,22 @@
 """`cavr sweep`, bad input of sweep and ablate, the category baseline (tiny stages)."""
 
-import csv
 import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-TINY = ["--set", "resolution=16", "--set", "walk_steps=30", "--set", "unshuffle_steps=30",
-        "--set", "rearrange_steps=60", "--set", "settle_steps=20", "--set", "diff_capacity=512"]
-
-
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "eval.cli", *args], capture_output=True,
-                          text=True)
-
-
-def _csv(path):
-    with open(path) as fh:
-        return list(csv.DictReader(fh))
-
-
-def _one_sentence(r):
-    lines = [x for x in r.stderr.splitlines() if x.strip() and "warp" not in x]
-    return r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr
+from cli_helpers import TINY, cli, one_sentence, read_csv
 
 
 def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path):
     sw = tmp_path / "sweep"
-    r = _cli("sweep", "--param", "epsilon_d", "--values", "1.5,3", "--episodes", "2",
+    r = cli("sweep", "--param", "epsilon_d", "--values", "1.5,3", "--episodes", "2",
              "--batch", "2", *TINY, "--out", str(sw))
     assert r.returncode == 0, r.stderr
-    summary = _csv(sw / "sweep.csv")
+    summary = read_csv(sw / "sweep.csv")
     assert [row["epsilon_d"] for row in summary] == ["1.5", "3"]
-    rows = _csv(sw / "sweep_episodes.csv")
+    rows = read_csv(sw / "sweep_episodes.csv")
     assert len(rows) == 4 and (sw / "sweep.png").stat().st_size > 10_000
     metrics = json.loads((sw / "metrics.json").read_text())
     for v in ("1.5", "3"):
@@ -46,12 +27,12 @@ def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path):
     # The value axis is vmapped inside the one program: value 3 gives what `cavr eval` gives.
     outs = []
     for name in ("eval_a", "eval_b"):
-        r = _cli("eval", "--set", "epsilon_d=3", "--episodes", "2", "--batch", "2", *TINY,
+        r = cli("eval", "--set", "epsilon_d=3", "--episodes", "2", "--batch", "2", *TINY,
                  "--out", str(tmp_path / name))
         assert r.returncode == 0, r.stderr
         outs.append((tmp_path / name / "episodes.csv").read_text())
     assert outs[0] == outs[1]  # same seed twice: identical episodes.csv
-    ev = _csv(tmp_path / "eval_a" / "episodes.csv")
+    ev = read_csv(tmp_path / "eval_a" / "episodes.csv")
     sel = [x for x in rows if float(x["epsilon_d"]) == 3.0]
     for a, b in zip(ev, sel):
         assert a["episode_id"] == b["episode_id"]
@@ -69,12 +50,12 @@ def test_sweep_and_ablate_bad_input(tmp_path):
                          (["--param", "epsilon_d", "--values", "-1"], "must be > 0"),
                          (["--param", "match_weights", "--values", "both,shiny"], "one of"),
                          (["--param", "epsilon_d", "--values", "1", "--agent", "null"], "null")):
-        r = _cli("sweep", *args, "--out", out)
-        assert _one_sentence(r) and needle in r.stderr, (args, r.stderr)
-    r = _cli("ablate", "--set", "match_weights=visual", "--out", out)
-    assert _one_sentence(r) and "conflicts" in r.stderr
-    r = _cli("eval", "--dataset", "mrmir", "--set", "resolution=0", "--out", out)
-    assert _one_sentence(r) and "positive" in r.stderr
+        r = cli("sweep", *args, "--out", out)
+        assert one_sentence(r) and needle in r.stderr, (args, r.stderr)
+    r = cli("ablate", "--set", "match_weights=visual", "--out", out)
+    assert one_sentence(r) and "conflicts" in r.stderr
+    r = cli("eval", "--dataset", "mrmir", "--set", "resolution=0", "--out", out)
+    assert one_sentence(r) and "positive" in r.stderr
 
 
 def test_category_labels_are_the_nearest_objects_family(roomr_small):
