@@ -22,9 +22,9 @@ import numpy as np
 from envs import fields as fl
 from envs import template as tp
 from envs.scene import generate_scene
-from envs.tasks import SceneTasks
+from envs.tasks import SceneTasks, change_slot
 
-GENERATOR_VERSION = "1.1"
+GENERATOR_VERSION = "1.2"  # 1.2: mrmir change counts cycle over apartments
 FAMILIES = ("roomr", "mrmir")
 SPLITS = ("train", "val", "test")
 SCENES = {"roomr": {"train": 80, "val": 20, "test": 20},
@@ -112,7 +112,8 @@ def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int
         for round_ in range(4):
             for i in pending:
                 t = st.draw(np.random.default_rng(_seed_seq(seed, family, split, scene_index,
-                                                            attempt, 1_000 + i, round_)), i)
+                                                            attempt, 1_000 + i, round_)),
+                            change_slot(family, scene_index, i))
                 if t is not None:
                     tasks[i] = t
             pending = [i for i in pending if i not in tasks]

@@ -51,11 +51,14 @@ class EnvConfig:
       camera: the agent's camera.
       renderer: 'fast' (the fused ray caster) or 'ref' (vmapped `mjx.ray`: depth and geom id
         only, RGB black; the reference for benchmarks).
+      render_capacity: static per-type candidate counts of the fast renderer
+        (`observe.render_capacity` of the rooms to be run), or None to test every geom.
     """
 
     family: str = "roomr"
     camera: CameraConfig = CameraConfig(resolution=64)
     renderer: str = "fast"
+    render_capacity: tuple[int, ...] | None = None
 
 
 @struct.dataclass
@@ -123,7 +126,8 @@ def _observe(cfg: EnvConfig, state: State, success) -> dict:
         frame["rgb"] = jnp.zeros(frame["depth"].shape + (3,), jnp.uint8)
     else:
         xpos, xmat = _kinematics(cfg, f, state.qpos)
-        frame = observe.render(xpos, xmat, observe.room_table(cfg.family, f), pose, cfg.camera)
+        table = observe.room_table(cfg.family, f, cfg.render_capacity)
+        frame = observe.render(xpos, xmat, table, pose, cfg.camera)
     return {"rgb": frame["rgb"], "depth": frame["depth"],
             "pose": pose_of(state.xy, state.heading, state.pitch),
             "action_success": jnp.asarray(success, bool), "holding": state.held >= 0,
@@ -229,7 +233,7 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     pos, quat = truth.object_poses(lay, state.qpos)
     rot = truth.quat_to_mat(quat)
     half = f["obj_half"]
-    table = observe.room_table(cfg.family, f)
+    table = observe.room_table(cfg.family, f, cfg.render_capacity)
     og = jnp.asarray(lay.openable_geoms)
     pose = pose_of(state.xy, state.heading, state.pitch)
     top = pos + jnp.einsum("nij,j->ni", rot, jnp.array([0.0, 0.0, 0.8])) * half[:, 2:3]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -12,6 +13,7 @@ from envs import mjx_model
 from envs import navigation as nav
 from envs import template as tp
 from envs.camera import CameraConfig
+from envs.raytests import SUPPORTED_TYPES
 from envs.render import GeomTable, geom_table_from_model, render
 
 RENDER_FIELDS = ("geom_size", "geom_rgba", "geom_texture")
@@ -24,15 +26,39 @@ def agent_pose(agent_start) -> np.ndarray:
                     np.float32)
 
 
-def room_table(family: str, fields: dict) -> GeomTable:
-    """The renderer's geom table for one room (or a batch, with a leading axis)."""
+def render_capacity(family: str, geom_rgba: np.ndarray, multiple: int = 8
+                    ) -> tuple[int, ...]:
+    """Static per-type candidate counts covering every room of `geom_rgba` (R, G, 4).
+
+    Per entry of `SUPPORTED_TYPES`, the most geoms of that type any of the rooms shows,
+    rounded up to `multiple` (so datasets of similar rooms share one compiled program) and
+    capped at the template's count. Host-side, from the dataset, before anything is traced.
+    """
+    m, lay = tp.template_model(family)
+    shown = np.asarray(geom_rgba)[..., 3].reshape(-1, m.ngeom) > 0
+    shown[:, lay.obj_collision] = False
+    caps = []
+    for typ in SUPPORTED_TYPES:
+        of_type = np.asarray(m.geom_type) == typ
+        most = int(shown[:, of_type].sum(1).max()) if of_type.any() else 0
+        caps.append(min(int(of_type.sum()), -(-most // multiple) * multiple))
+    return tuple(caps)
+
+
+def room_table(family: str, fields: dict, capacity: tuple[int, ...] | None = None
+               ) -> GeomTable:
+    """The renderer's geom table for one room (or a batch, with a leading axis).
+
+    `capacity` (static; see `render_capacity`) limits the geoms tested per type to the ones a
+    room shows."""
     m, lay = tp.template_model(family)
     rgba = jnp.asarray(fields["geom_rgba"], jnp.float32)
     is_col = np.zeros(m.ngeom, bool)
     is_col[lay.obj_collision] = True
     active = (rgba[..., 3] > 0) & ~jnp.asarray(is_col)
-    return geom_table_from_model(m, texture=fields["geom_texture"], active=active,
-                                 size=fields["geom_size"], rgba=rgba)
+    table = geom_table_from_model(m, texture=fields["geom_texture"], active=active,
+                                  size=fields["geom_size"], rgba=rgba)
+    return dataclasses.replace(table, capacity=capacity)
 
 
 def render_room(family: str, cfg: CameraConfig, mx, fields: dict, qpos: jax.Array,

@@ -1,13 +1,13 @@
 """Fused RGB-D ray caster for MJX scenes of planes, boxes, spheres and capsules.
 
 One room per call; ``render_batch`` vmaps over rooms. Per frame, every geom's world pose is
-turned into a local ray origin once; the ray/geom tests then broadcast a chunk of geoms of
-one type over all pixels (``(chunk, P)`` arrays), and ``lax.scan`` over the chunks carries
-the running nearest hit ``(t, id)`` per pixel, so ``(pixels, geoms)`` is never materialised
-for all geoms at once (``chunk=None``: one broadcast per geom type). Camera rays are
-separable (column term + row term), so a geom-frame ray direction costs one add per
+turned into a local ray origin once; the nearest-hit search (``envs.raycast_core``) then
+tests the candidate geoms of each type against all pixels, either as one fused packed-key
+min reduction (GPU) or as a ``lax.scan`` over chunks of geoms carrying the running hit
+(CPU), so ``(pixels, geoms)`` is never materialised. Camera rays are separable (column
+term + row term + focal term), so a geom-frame ray direction costs three multiply-adds per
 component and pixel. Shading is deferred: only the winning geom of each pixel is gathered.
-``chunk`` is static (under ``jax.jit``, a ``static_argnames``).
+``chunk`` (the search strategy) and the table's ``capacity`` are static.
 
 Ray semantics follow MuJoCo's ``mj_ray`` (checked against the C function in the tests):
 - a ray starting inside a box, sphere or capsule hits its far side (the exit distance);
@@ -33,17 +33,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from jax import lax
 
 from envs.camera import CameraConfig, camera_rotation
-
-_G = mujoco.mjtGeom
-PLANE, SPHERE, CAPSULE, BOX = (int(t) for t in (_G.mjGEOM_PLANE, _G.mjGEOM_SPHERE,
-                                                 _G.mjGEOM_CAPSULE, _G.mjGEOM_BOX))
-SUPPORTED_TYPES = (PLANE, SPHERE, CAPSULE, BOX)
+from envs.raycast_core import nearest
+from envs.raytests import BOX, CAPSULE, PLANE, SPHERE, SUPPORTED_TYPES  # noqa: F401 (re-exported)
 
 TEX_PLAIN, TEX_CHECKER, TEX_STRIPES = 0, 1, 2
-MINVAL = 1e-15  # mujoco.mjMINVAL
 _L_KEY = np.array([0.25, 0.5, 0.83], np.float32) / np.linalg.norm([0.25, 0.5, 0.83])
 _L_FILL = np.array([-0.5, -0.3, 0.3], np.float32) / np.linalg.norm([-0.5, -0.3, 0.3])
 AMBIENT, KEY, FILL = 0.3, 0.6, 0.25
@@ -61,6 +56,10 @@ class GeomTable:
       texture: (G, 4) float32 ``[kind (0 plain, 1 checker, 2 stripes), cycles per metre,
         contrast 0..1, phase]``.
       active: (G,) bool; inactive (parked) geoms are never hit.
+      capacity: static, optional; per entry of ``SUPPORTED_TYPES`` the most visible geoms of
+        that type a room shows (``render_capacity``): only the first that many visible geoms
+        of the type are tested. None tests every geom. A room showing more is drawn wrong,
+        so derive it from the rooms that will be rendered.
     Leaves may carry a leading room axis; ``table_axes`` gives the matching vmap axes.
     """
 
@@ -69,6 +68,7 @@ class GeomTable:
     rgba: jax.Array
     texture: jax.Array
     active: jax.Array
+    capacity: tuple[int, ...] | None = None
 
     @property
     def types(self) -> np.ndarray:
@@ -76,7 +76,7 @@ class GeomTable:
 
 
 jax.tree_util.register_dataclass(
-    GeomTable, data_fields=["size", "rgba", "texture", "active"], meta_fields=["geom_type"]
+    GeomTable, data_fields=["size", "rgba", "texture", "active"], meta_fields=["geom_type", "capacity"]
 )
 
 
@@ -125,126 +125,13 @@ def table_axes(table: GeomTable) -> GeomTable:
         rgba=ax(table.rgba, 2),
         texture=ax(table.texture, 2),
         active=ax(table.active, 1),
+        capacity=table.capacity,
     )
 
 
-def _quad(b: jax.Array, c: jax.Array, a=1.0) -> tuple[jax.Array, jax.Array]:
-    """Non-negative roots of ``a x^2 + 2 b x + c = 0`` (inf where none), as MuJoCo."""
-    det = b * b - a * c
-    sq = jnp.sqrt(jnp.maximum(det, 0.0))
-    a = jnp.where(a == 0, MINVAL, a)
-    x0, x1 = (-b - sq) / a, (-b + sq) / a
-    bad = det < MINVAL
-    return jnp.where(bad | (x0 < 0), jnp.inf, x0), jnp.where(bad | (x1 < 0), jnp.inf, x1)
 
 
-def _safe(x: jax.Array) -> jax.Array:
-    return jnp.where(x == 0, MINVAL, x)
-
-
-# Ray/geom tests in struct-of-arrays form: o = (ox, oy, oz) local origins and s = (sx, sy, sz)
-# sizes, each (K, 1, ...); d = (dx, dy, dz) local directions (not necessarily unit), each
-# (K, *pix); a = |d|^2. Each returns t (K, *pix) in units of |d|, inf where the ray misses.
-
-
-def _hit_plane(o, d, s, _a):
-    t = -o[2] / _safe(d[2])
-    ok = (d[2] <= -MINVAL) & (t >= 0)
-    for k in (0, 1):  # finite rectangle when size > 0
-        ok &= (s[k] <= 0) | (jnp.abs(o[k] + t * d[k]) <= s[k])
-    return jnp.where(ok, t, jnp.inf)
-
-
-def _hit_sphere(o, d, s, a):
-    b = o[0] * d[0] + o[1] * d[1] + o[2] * d[2]
-    x0, x1 = _quad(b, o[0] * o[0] + o[1] * o[1] + o[2] * o[2] - s[0] * s[0], a)
-    return jnp.where(jnp.isinf(x0), x1, x0)
-
-
-def _hit_capsule(o, d, s, a):
-    r, h = s[0], s[1]
-    bxy = o[0] * d[0] + o[1] * d[1]
-    cxy = o[0] * o[0] + o[1] * o[1] - r * r
-    x0, x1 = _quad(bxy, cxy, d[0] * d[0] + d[1] * d[1])
-    x = jnp.where(jnp.isinf(x0), x1, x0)
-    x = jnp.where(jnp.abs(o[2] + x * d[2]) <= h, x, jnp.inf)
-    for sign in (1.0, -1.0):  # top cap, bottom cap: accept only the outer half-sphere
-        dz = o[2] - sign * h
-        y0, y1 = _quad(bxy + dz * d[2], cxy + dz * dz, a)
-        for y in (y0, y1):
-            x = jnp.where((sign * (o[2] + y * d[2]) >= h) & (y < x), y, x)
-    return x
-
-
-def _hit_box(o, d, s, _a):
-    tn, tf = None, None
-    for k in range(3):
-        inv = 1.0 / _safe(d[k])
-        t1, t2 = (-s[k] - o[k]) * inv, (s[k] - o[k]) * inv
-        lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
-        tn = lo if tn is None else jnp.maximum(tn, lo)
-        tf = hi if tf is None else jnp.minimum(tf, hi)
-    t = jnp.where(tn >= 0, tn, tf)
-    return jnp.where((tn <= tf) & (tf >= 0), t, jnp.inf)
-
-
-_HIT = {PLANE: _hit_plane, SPHERE: _hit_sphere, CAPSULE: _hit_capsule, BOX: _hit_box}
-
-
-def _cast(geom_xpos, geom_xmat, table, origin, local_dirs, norm2, pix_shape, chunk):
-    """Nearest visible geom per ray, in units of the (unnormalised) ray directions.
-
-    ``local_dirs(r)`` gives the 3 direction components, each (K, *pix_shape), in the frames
-    of rotations r (K, 3, 3), or in world axes, each pix_shape, when r is None (spheres);
-    ``norm2`` is the squared direction length (pix_shape or scalar).
-    """
-    pos = jnp.asarray(geom_xpos, jnp.float32)
-    rot = jnp.asarray(geom_xmat, jnp.float32).reshape(-1, 3, 3)
-    visible = table.active & (table.rgba[:, 3] != 0)
-    o_world = jnp.asarray(origin, jnp.float32) - pos
-    o_local = jnp.einsum("gcl,gc->gl", rot, o_world)  # world->local, once per frame
-    t_best = jnp.full(pix_shape, jnp.inf, jnp.float32)
-    id_best = jnp.full(pix_shape, -1, jnp.int32)
-    bshape = (-1,) + (1,) * len(pix_shape)
-    types = table.types
-    for typ in SUPPORTED_TYPES:
-        idx = np.nonzero(types == typ)[0]
-        if idx.size == 0:
-            continue
-        k = idx.size if chunk is None else min(int(chunk), idx.size)
-        n_chunks = -(-idx.size // k)
-        pad = n_chunks * k - idx.size
-        ids = np.concatenate([idx, np.full(pad, idx[0])]).astype(np.int32)
-        valid = np.concatenate([np.ones(idx.size, bool), np.zeros(pad, bool)])
-        o_g = o_world if typ == SPHERE else o_local  # spheres need no rotation
-        xs = (
-            jnp.asarray(ids.reshape(n_chunks, k)),
-            o_g[ids].reshape(n_chunks, k, 3),
-            rot[ids].reshape(n_chunks, k, 3, 3),
-            table.size[ids].reshape(n_chunks, k, 3),
-            (visible[ids] & valid).reshape(n_chunks, k),
-        )
-
-        def body(carry, x, typ=typ):
-            t_run, id_run = carry
-            gid, o, r, s, vis = x
-            d = local_dirs(None if typ == SPHERE else r)
-            o = tuple(o[:, i].reshape(bshape) for i in range(3))
-            t = _HIT[typ](o, d, tuple(s[:, i].reshape(bshape) for i in range(3)), norm2)
-            t = jnp.where(vis.reshape(bshape), t, jnp.inf)
-            kmin = jnp.argmin(t, axis=0)
-            tmin = jnp.min(t, axis=0)
-            better = tmin < t_run
-            return (jnp.where(better, tmin, t_run), jnp.where(better, gid[kmin], id_run)), None
-
-        if n_chunks == 1:
-            (t_best, id_best), _ = body((t_best, id_best), jax.tree.map(lambda a: a[0], xs))
-        else:
-            (t_best, id_best), _ = lax.scan(body, (t_best, id_best), xs)
-    return t_best, id_best
-
-
-def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk: int | None = 1):
+def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk="auto"):
     """Nearest visible geom along rays from one origin.
 
     Args:
@@ -253,20 +140,16 @@ def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk: int | N
       table: GeomTable of one room (no room axis).
       origin: (3,) ray origin.
       dirs: (P, 3) unit ray directions.
-      chunk: static geoms per scan step (None: each geom type in one broadcast).
+      chunk: static search strategy (``envs.raycast_core.nearest``: "auto", "fused", geoms
+        per scan step, or None).
 
     Returns:
       ``(dist (P,) float32, inf for a miss; geom_id (P,) int32, -1 for a miss)``.
     """
     dirs = jnp.asarray(dirs, jnp.float32)
-    dw = (dirs[:, 0], dirs[:, 1], dirs[:, 2])
-
-    def local_dirs(r):
-        if r is None:
-            return dw
-        return tuple(sum(dw[c] * r[:, c, a, None] for c in range(3)) for a in range(3))
-
-    return _cast(geom_xpos, geom_xmat, table, origin, local_dirs, 1.0, dirs.shape[:1], chunk)
+    terms = (dirs[:, 0], dirs[:, 1], dirs[:, 2])
+    return nearest(geom_xpos, geom_xmat, table, origin, jnp.eye(3), terms, 1.0, dirs.shape[:1],
+                   chunk)
 
 
 def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
@@ -286,18 +169,8 @@ def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
     fpx = jnp.float32(cfg.focal_px)
     dworld = tuple(xj * right[a] + yi * up[a] + fpx * fwd[a] for a in range(3))
     norm2 = xj * xj + yi * yi + fpx * fpx
-
-    def local_dirs(r):
-        if r is None:
-            return tuple(x[None] for x in dworld)
-        ax = [jnp.einsum("kca,c->ka", r, v) for v in (right, up, fwd)]  # (K, 3) each
-        return tuple(
-            (xj[None] * ax[0][:, a, None, None] + fpx * ax[2][:, a, None, None])
-            + yi[None] * ax[1][:, a, None, None]
-            for a in range(3)
-        )
-
-    t, gid = _cast(geom_xpos, geom_xmat, table, pose[:3], local_dirs, norm2, (h, w), chunk)
+    t, gid = nearest(geom_xpos, geom_xmat, table, pose[:3], jnp.stack([right, up, fwd]),
+                     (xj, yi, fpx), norm2, (h, w), chunk)
     norm = jnp.sqrt(norm2)
     dirs = jnp.stack(dworld, axis=-1) / norm[..., None]
     return t * norm, gid, dirs
@@ -332,7 +205,7 @@ def _texture(q, in_face, tex):
     return 1.0 - jnp.clip(contrast, 0.0, 1.0) * pattern
 
 
-def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=1):
+def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk="auto"):
     """Renders one room.
 
     Args:
@@ -341,8 +214,9 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
       table: GeomTable of this room (no room axis).
       pose: (5,) camera pose ``(x, y, z, yaw, pitch)``.
       cfg: static camera configuration.
-      chunk: static geoms per scan step (None: whole geom type at once); 1, a plain scan
-        over geoms, was fastest on CPU (``eval.bench_render --chunks``).
+      chunk: static search strategy (``envs.raycast_core.nearest``): "auto" (default) is the
+        packed-key reduction ("fused") on GPU and a plain scan over geoms (1) on CPU, the
+        fastest of each in ``cavr bench render --chunks 1,8,fused``.
 
     Returns:
       dict with depth (H, W) float32 metres along the ray (``max_range`` on a miss),
@@ -383,7 +257,8 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
     }
 
 
-def render_batch(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=1):
+def render_batch(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig,
+                 chunk="auto"):
     """Renders B rooms: ``vmap(render, in_axes=(0, 0, table_axes(table), 0, None))``.
 
     Args:

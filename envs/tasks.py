@@ -1,6 +1,6 @@
 """Rearrangement tasks per RoomR's generator: the shuffle of a settled goal scene.
 
-Episode `i` of a scene moves `1 + floor(5 i / 50)` objects when no openable is changed; for
+Change slot `i` of a scene (its episode index; for `mrmir` 17 x the apartment index mod 50) moves `1 + floor(5 i / 50)` objects when no openable is changed; for
 odd `i` in a scene with openables it changes one openness (by more than 0.2) and moves
 `floor(5 i / 50)` objects, so total changes are uniform on 1..5 over a scene's 50 episodes.
 A moved object goes to another free place on a support surface (for `mrmir` possibly in
@@ -40,8 +40,18 @@ def budgets(family: str, area: float) -> tuple[int, int]:
     return EXPLORE_BUDGET[k], NAV_BUDGET[k]
 
 
+def change_slot(family: str, scene_index: int, episode_index: int) -> int:
+    """Which of RoomR's 50 per-scene change counts an episode takes.
+
+    RoomR cycles the counts over a scene's 50 episodes; `mrmir` has one episode per apartment,
+    so the cycle runs over apartments instead (else every apartment would get one move),
+    stepped by 17 (coprime to 50) so that any few consecutive apartments already mix counts.
+    """
+    return episode_index if family == "roomr" else (17 * scene_index) % 50
+
+
 def num_changes(i: int, has_openables: bool) -> tuple[int, int]:
-    """(moves, openness changes) of episode `i` of a scene."""
+    """(moves, openness changes) of change slot `i` (see `change_slot`)."""
     base = (5 * i) // 50
     if i % 2 == 1 and has_openables:
         return base, 1
@@ -186,7 +196,8 @@ class SceneTasks:
         return qpos, False
 
     def draw(self, rng: np.random.Generator, i: int, max_redraws: int = 30) -> Task | None:
-        """Task for episode `i` of this scene, or None when none is valid in `max_redraws`."""
+        """Task of change slot `i` (see `change_slot`), or None when none is valid in
+        `max_redraws`."""
         f, lay = self.fields, self.layout
         valid_obj = np.flatnonzero(f["obj_valid"])
         valid_open = np.flatnonzero(f["open_valid"])

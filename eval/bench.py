@@ -36,9 +36,11 @@ def roomr_scene(batch: int, seed: int = 0) -> bench_render.BenchScene:
     active = f["geom_rgba"][:, 3] > 0
     active[tp.template_model("roomr")[1].obj_collision] = False
     del m
+    from envs.observe import render_capacity
+
     return bench_render.BenchScene(model, qpos, poses, geom_size=f["geom_size"][None].repeat(
         batch, 0).astype(np.float32), texture=f["geom_texture"].astype(np.float32),
-        active=active)
+        active=active, capacity=render_capacity("roomr", f["geom_rgba"][None]))
 
 
 def main(argv) -> int:
@@ -49,7 +51,10 @@ def main(argv) -> int:
     r.add_argument("--batch", type=int, default=64)
     r.add_argument("--resolution", type=int, default=64)
     r.add_argument("--reps", type=int, default=5)
-    r.add_argument("--chunks", default="1", help="comma-separated fast-path chunk sizes")
+    r.add_argument("--chunks", default="auto",
+                   help="comma-separated fast-path searches: geoms per scan step, none, fused "
+                        "or auto (fused on GPU, 1 on CPU); each timed with and without the "
+                        "scene's render capacity")
     r.add_argument("--skip-ref", action="store_true")
     r.add_argument("--json", default=None, help="also write the record here")
     t = sub.add_parser("step", help="room-steps/s of the env step, fast path and reference")
@@ -71,7 +76,12 @@ def main(argv) -> int:
     if a.what == "step":
         rec = bench_step(a.batch, a.resolution, a.reps, a.skip_ref)
     else:
-        chunks = tuple(None if c.lower() == "none" else int(c) for c in a.chunks.split(","))
+        try:
+            chunks = tuple(bench_render._chunk(c.strip()) for c in a.chunks.split(","))
+        except ValueError:
+            from eval.errors import UsageError
+            raise UsageError(f"--chunks takes positive integers, none, fused or auto, got "
+                             f"'{a.chunks}'.") from None
         rec = bench_render.run(a.batch, a.resolution, a.reps, chunks, scene_fn=roomr_scene,
                                skip_ref=a.skip_ref)
     rec["scene"] = "roomr template (generated val scenes)"
@@ -97,11 +107,16 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool) -> dict:
     acts = jnp.asarray(rng.choice([A.MOVE_AHEAD, A.ROTATE_LEFT, A.ROTATE_RIGHT, A.LOOK_DOWN,
                                    A.LOOK_UP], batch), jnp.int32)
     pts = jnp.zeros((batch, 3), jnp.float32)
+    from envs.observe import render_capacity
+
+    cap = render_capacity("roomr", arrays["geom_rgba"])
     dev = jax.devices()[0]
     rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
-           "resolution": resolution, "reps": reps, "jax": jax.__version__}
+           "resolution": resolution, "reps": reps, "jax": jax.__version__,
+           "render_capacity": list(cap)}
     for name in ("fast",) + (() if skip_ref else ("ref",)):
-        cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer=name)
+        cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer=name,
+                          render_capacity=cap if name == "fast" else None)
         reset, step = E.batched(cfg)
         s = reset(tasks, jnp.ones(batch, jnp.int32))
         first, med = bench_render._time(step, (s, acts, pts), reps)

@@ -116,6 +116,7 @@ def _setup(a):
         arrays, _ = get_dataset("roomr", a.split, a.episodes, a.seed, a.data)
     except DatasetError as err:
         raise UsageError(str(err)) from None
+    cfg = cfg.for_dataset(arrays)
     host = []
     for rows in batches_of(a.episodes, a.batch):
         pad = rows + [rows[-1]] * (a.batch - len(rows))  # one shape, as in run_batches

@@ -39,6 +39,8 @@ class BenchScene:
       geom_size: optional (B, G, 3) per-room sizes.
       texture: optional (G, 4) or (B, G, 4) texture parameters.
       active: optional (G,) or (B, G) bool.
+      capacity: optional per-type candidate counts (``envs.observe.render_capacity``); the
+        fast path is then timed with and without them (keys ``<chunk>`` and ``<chunk>+cap``).
     """
 
     model: mujoco.MjModel
@@ -47,6 +49,7 @@ class BenchScene:
     geom_size: np.ndarray | None = None
     texture: np.ndarray | None = None
     active: np.ndarray | None = None
+    capacity: tuple[int, ...] | None = None
 
 
 def _room_xml(rng: np.random.Generator, n_objects: int) -> str:
@@ -146,10 +149,14 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
     rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
            "resolution": resolution, "ngeom": int(scene.model.ngeom), "reps": reps,
            "jax": jax.__version__, "fast": {}}
+    rec["capacity"] = None if scene.capacity is None else list(scene.capacity)
     for chunk in chunks:
-        fast = jax.jit(lambda xp, xm, tb, p, c=chunk: render_batch(xp, xm, tb, p, cfg, chunk=c))
-        first, med = _time(fast, (data.geom_xpos, data.geom_xmat, table, poses), reps)
-        rec["fast"][str(chunk)] = {"fps": batch / med, "median_s": med, "first_s": first}
+        for cap in (None,) + (() if scene.capacity is None else (scene.capacity,)):
+            tb = dataclasses.replace(table, capacity=cap)
+            fast = jax.jit(lambda xp, xm, t, p, c=chunk: render_batch(xp, xm, t, p, cfg, chunk=c))
+            first, med = _time(fast, (data.geom_xpos, data.geom_xmat, tb, poses), reps)
+            rec["fast"][str(chunk) + ("+cap" if cap else "")] = {
+                "fps": batch / med, "median_s": med, "first_s": first}
     best = max(rec["fast"], key=lambda k: rec["fast"][k]["fps"])
     rec["fast_best_chunk"], rec["fast_fps"] = best, rec["fast"][best]["fps"]
     if not skip_ref:
@@ -166,7 +173,7 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
 
 
 def _chunk(s: str):
-    return None if s.lower() == "none" else int(s)
+    return None if s.lower() == "none" else s if s in ("fused", "auto") else int(s)
 
 
 def main(argv=None) -> dict:
@@ -175,7 +182,8 @@ def main(argv=None) -> dict:
     p.add_argument("--resolution", type=int, default=64)
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--chunks", type=lambda s: [_chunk(x) for x in s.split(",")], default=[1, 8],
-                   help="comma list of fast-path chunk sizes ('none' = whole type at once)")
+                   help="comma list of fast-path searches: geoms per scan step, 'none' (whole type "
+                   "at once), 'fused' (packed-key reduction) or 'auto'")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-ref", action="store_true")
     p.add_argument("--json", type=str, default=None)

@@ -54,6 +54,7 @@ class EpisodeConfig:
     settle_steps: int = 100
     use_encoder: bool = True
     family: str = "roomr"
+    render_capacity: tuple[int, ...] | None = None  # from the dataset (`for_dataset`)
 
     def __post_init__(self):
         from cavr_jax.matching import METHODS
@@ -65,7 +66,16 @@ class EpisodeConfig:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got '{value}'")
 
     def env(self) -> E.EnvConfig:
-        return E.EnvConfig(self.family, CameraConfig(resolution=self.resolution))
+        return E.EnvConfig(self.family, CameraConfig(resolution=self.resolution),
+                           render_capacity=self.render_capacity)
+
+    def for_dataset(self, arrays: dict) -> "EpisodeConfig":
+        """This config with the renderer's per-type candidate counts of the dataset's rooms
+        (exact for every room of `arrays`; see `envs.observe.render_capacity`)."""
+        from envs.observe import render_capacity
+
+        cap = render_capacity(self.family, np.asarray(arrays["geom_rgba"]))
+        return dataclasses.replace(self, render_capacity=cap)
 
     def layout(self):
         return tp.template_model(self.family)[1]

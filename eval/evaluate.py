@@ -76,6 +76,9 @@ def parse_param_value(key: str, text: str, flag: str = "--set"):
     return v
 
 
+NOT_SETTABLE = ("agent", "family", "render_capacity")  # flags, or derived from the dataset
+
+
 def parse_sets(items) -> tuple[dict, dict]:
     """--set key=value pairs -> (traced params, static config overrides)."""
     params, static = {}, {}
@@ -86,7 +89,7 @@ def parse_sets(items) -> tuple[dict, dict]:
         key, value = item.split("=", 1)
         if key in EP.PARAM_NAMES:
             params[key] = parse_param_value(key, value)
-        elif key in fields and key not in ("agent", "family"):
+        elif key in fields and key not in NOT_SETTABLE:
             kind = type(getattr(EP.EpisodeConfig(), key))
             try:
                 static[key] = (value.lower() in ("1", "true", "yes")) if kind is bool else \
@@ -97,7 +100,7 @@ def parse_sets(items) -> tuple[dict, dict]:
                 raise UsageError(f"--set {key} must be a positive integer, got {value}.")
         else:
             known = ", ".join(list(EP.PARAM_NAMES) + [k for k in fields
-                                                      if k not in ("agent", "family")])
+                                                      if k not in NOT_SETTABLE])
             raise UsageError(f"Unknown parameter '{key}'; known: {known}.")
     return params, static
 
@@ -184,15 +187,16 @@ def prepare(args, command: str, extra: dict | None = None):
     check_request(args.dataset, args.split, args.episodes)
     params_over, static_over = parse_sets(args.set)
     cfg = episode_config(args.agent, args.dataset, args.preset, static_over)
+    arrays, manifest = get_dataset(args.dataset, args.split, args.episodes, args.seed, args.data)
+    if manifest["family"] != args.dataset:
+        raise UsageError(f"--data '{args.data}' holds a {manifest['family']} dataset, not "
+                         f"{args.dataset}.")
+    cfg = cfg.for_dataset(arrays)
     config = {"command": command, "dataset": args.dataset, "split": args.split,
               "episodes": args.episodes, "seed": args.seed, "agent": args.agent,
               "data": args.data, "batch": args.batch, "encoder": args.encoder,
               "params": params_over, "episode_config": dataclasses.asdict(cfg),
               **(extra or {})}
-    arrays, manifest = get_dataset(args.dataset, args.split, args.episodes, args.seed, args.data)
-    if manifest["family"] != args.dataset:
-        raise UsageError(f"--data '{args.data}' holds a {manifest['family']} dataset, not "
-                         f"{args.dataset}.")
     claim_run_folder(args.out, config)
     n = args.episodes or manifest["num_episodes"]
     enc_cfg, enc_params = (None, None)

@@ -126,11 +126,14 @@ def scene():
     return m_c, mx, table, ref
 
 
-_raycast = jax.jit(raycast)
+_raycast = jax.jit(raycast, static_argnames="chunk")
+_render = jax.jit(render, static_argnames="chunk")
+SEARCHES = [1, "fused"]  # scan over geoms (CPU default), packed-key reduction (GPU default)
 
 
+@pytest.mark.parametrize("chunk", SEARCHES)
 @pytest.mark.parametrize("gtype", ["box", "sphere", "capsule", "plane"])
-def test_random_primitives_match_mj_ray(gtype):
+def test_random_primitives_match_mj_ray(gtype, chunk):
     """Random sizes, poses and rays (origins inside geoms too) against C mj_ray, one geom."""
     rng = np.random.default_rng(len(gtype))
     for _ in range(6):
@@ -147,7 +150,8 @@ def test_random_primitives_match_mj_ray(gtype):
         dirs = rng.normal(size=(64, 3))
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
         dist, ids = _raycast(d.geom_xpos, d.geom_xmat, geom_table_from_model(m),
-                             jnp.asarray(origin, jnp.float32), jnp.asarray(dirs, jnp.float32))
+                             jnp.asarray(origin, jnp.float32), jnp.asarray(dirs, jnp.float32),
+                             chunk=chunk)
         gid = np.zeros(1, np.int32)
         want = np.array([mujoco.mj_ray(m, d, origin, v, None, 1, -1, gid) for v in dirs])
         hit = want >= 0
@@ -193,7 +197,8 @@ def test_wall_depth_and_backprojection(scene):
 
 
 @pytest.mark.parametrize("qpos", QPOS, ids=["closed", "open"])
-def test_depth_matches_mj_ray(scene, qpos):
+@pytest.mark.parametrize("chunk", SEARCHES)
+def test_depth_matches_mj_ray(scene, qpos, chunk):
     m_c, _, table, ref = scene
     d = _forward(m_c, qpos)
     dx = mjx.put_data(_MODEL, d)
@@ -204,7 +209,7 @@ def test_depth_matches_mj_ray(scene, qpos):
         off = ~_edges(ids_c)
         assert off.mean() > 0.6
         seen |= set(np.unique(ids_c).tolist())
-        fast = _fast(d.geom_xpos, d.geom_xmat, table, jnp.asarray(pose), CFG)
+        fast = _render(d.geom_xpos, d.geom_xmat, table, jnp.asarray(pose), CFG, chunk=chunk)
         slow = ref(dx, jnp.asarray(pose), jnp.asarray(ACTIVE))
         for out in (fast, slow):
             depth, ids = np.asarray(out["depth"]), np.asarray(out["geom_id"])
@@ -270,7 +275,8 @@ def test_geoms_with_materials():
                                [[0.1, 0.2, 0.3, 1.0], [0.5, 0.5, 0.5, 1.0]], atol=1e-7)
 
 
-def test_rays_from_inside_geoms(scene):
+@pytest.mark.parametrize("chunk", SEARCHES)
+def test_rays_from_inside_geoms(scene, chunk):
     """mj_ray semantics: inside a box/sphere/capsule the far side is hit; planes one-sided."""
     m_c, _, table, _ = scene
     d = _forward(m_c, QPOS[0])
@@ -282,21 +288,23 @@ def test_rays_from_inside_geoms(scene):
     for pose, name in inside:
         depth_c, ids_c = _mj_ray_image(m_c, d, pose, RES)
         assert (ids_c == GID[name]).all()
-        out = _fast(d.geom_xpos, d.geom_xmat, table, jnp.asarray(pose, jnp.float32), CFG)
+        out = _render(d.geom_xpos, d.geom_xmat, table, jnp.asarray(pose, jnp.float32), CFG,
+                      chunk=chunk)
         np.testing.assert_array_equal(np.asarray(out["geom_id"]), ids_c)
         np.testing.assert_allclose(np.asarray(out["depth"]), depth_c, atol=1e-4)
     # Centre of sphere2 (radius 0.5): every ray exits at 0.5.
-    out = _fast(d.geom_xpos, d.geom_xmat, table, jnp.array([-1.5, 2.5, 1.0, 0.7, 0.1]), CFG)
+    out = _render(d.geom_xpos, d.geom_xmat, table, jnp.array([-1.5, 2.5, 1.0, 0.7, 0.1]), CFG,
+                  chunk=chunk)
     np.testing.assert_allclose(np.asarray(out["depth"]), 0.5, atol=1e-5)
     # Below the floor looking up: the plane is one-sided, the ceiling-less room is a miss.
     below = jnp.array([-3.5, 3.5, -1.0, 0.0, math.pi / 2 - 0.3])
     depth_c, ids_c = _mj_ray_image(m_c, d, np.asarray(below), RES)
-    out = _fast(d.geom_xpos, d.geom_xmat, table, below, CFG)
+    out = _render(d.geom_xpos, d.geom_xmat, table, below, CFG, chunk=chunk)
     assert not (ids_c == GID["floor"]).any()
     np.testing.assert_array_equal(np.asarray(out["geom_id"]), ids_c)
 
 
-@pytest.mark.parametrize("chunk", [4, None])
+@pytest.mark.parametrize("chunk", [4, None, "fused"])
 def test_chunked_broadcast_matches_scan(scene, chunk):
     m_c, _, table, _ = scene
     d = _forward(m_c, QPOS[1])
@@ -305,7 +313,7 @@ def test_chunked_broadcast_matches_scan(scene, chunk):
     a = fn(d.geom_xpos, d.geom_xmat, table, pose, CFG, chunk=chunk)
     b = _fast(d.geom_xpos, d.geom_xmat, table, pose, CFG)
     np.testing.assert_array_equal(a["geom_id"], b["geom_id"])
-    np.testing.assert_allclose(a["depth"], b["depth"], atol=1e-6)
+    np.testing.assert_allclose(a["depth"], b["depth"], rtol=2e-6)  # a few float32 ulps
 
 
 def test_shading_differs_between_faces(scene):

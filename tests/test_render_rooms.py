@@ -144,3 +144,37 @@ def test_reference_path_and_agent_geometry_on_a_generated_room(roomr_small):
     floor = gid == tp.template_model("roomr")[1].floor
     assert floor.any()
     np.testing.assert_allclose(pts[floor][:, 2], 0.0, atol=1e-4)
+
+
+def test_render_capacity_skips_parked_geoms_and_changes_nothing(roomr_small):
+    import functools
+
+    from envs import mjx_model
+    from envs.render import render
+
+    arrays, _ = roomr_small
+    cap = observe.render_capacity("roomr", arrays["geom_rgba"])
+    m, lay = tp.template_model("roomr")
+    assert sum(cap) < m.ngeom - len(lay.obj_collision)  # parked geoms are not tested
+    mx = mjx_model.template("roomr")
+    cfg = CameraConfig(resolution=RES)
+
+    def one(f, q, pose, capacity, chunk):
+        xpos, xmat, _ = mjx_model.kinematics(mx, f, q)
+        return render(xpos, xmat, observe.room_table("roomr", f, capacity), pose, cfg,
+                      chunk=chunk)
+
+    eps = [0, 2, 55, 60]
+    fs = [ds.episode_fields(arrays, e) for e in eps]
+    batch = {k: jnp.stack([observe.device_fields(f)[k] for f in fs])
+             for k in observe.device_fields(fs[0])}
+    q = jnp.asarray(np.stack([f["start_qpos"] for f in fs]), jnp.float32)
+    poses = np.stack([observe.agent_pose(f["agent_start"]) for f in fs])
+    poses[:, 3] += np.arange(len(eps)) * np.pi / 2
+    for chunk in (1, "fused"):
+        full, culled = (jax.jit(jax.vmap(functools.partial(one, capacity=c, chunk=chunk)))(
+            batch, q, jnp.asarray(poses)) for c in (None, cap))
+        np.testing.assert_array_equal(np.asarray(culled["geom_id"]), np.asarray(full["geom_id"]))
+        np.testing.assert_allclose(np.asarray(culled["depth"]), np.asarray(full["depth"]),
+                                   rtol=2e-6)
+        np.testing.assert_array_equal(np.asarray(culled["rgb"]), np.asarray(full["rgb"]))

@@ -14,6 +14,26 @@ def test_change_schedule_is_uniform_over_1_to_5():
     assert [sum(tasks.num_changes(i, False)) for i in range(0, 50, 10)] == [1, 2, 3, 4, 5]
 
 
+def test_mrmir_change_counts_cycle_over_apartments():
+    # one episode per apartment: the RoomR schedule runs over apartments, well mixed
+    slots = [tasks.change_slot("mrmir", s, 0) for s in range(50)]
+    assert sorted(slots) == list(range(50))
+    totals = [sum(tasks.num_changes(k, True)) for k in slots]
+    assert np.bincount(totals, minlength=6)[1:].tolist() == [10] * 5
+    assert len(set(totals[:5])) >= 3
+    assert [tasks.change_slot("roomr", 3, i) for i in range(50)] == list(range(50))
+
+
+def test_generated_mrmir_episodes_follow_the_slot_schedule():
+    from envs import dataset as ds
+
+    a, _ = ds.generate("mrmir", "val", episodes=4, seed=0, workers=1)
+    for e in range(4):
+        k = tasks.change_slot("mrmir", int(a["scene_index"][e]), 0)
+        n_move, n_open = tasks.num_changes(k, bool(a["open_valid"][e].any()))
+        assert a["moved"][e].sum() == n_move and a["open_changed"][e].sum() == n_open
+
+
 def test_budgets_follow_the_area_bins():
     assert tasks.budgets("roomr", 30.0) == (300, 50)
     assert [tasks.budgets("mrmir", a) for a in (5, 30, 100, 200, 400)] == [
