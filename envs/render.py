@@ -2,12 +2,11 @@
 
 One room per call; ``render_batch`` vmaps over rooms. Per frame, every geom's world pose is
 turned into a local ray origin once; the nearest-hit search (``envs.raycast_core``) then
-tests the candidate geoms of each type against all pixels, either as one fused packed-key
-min reduction (GPU) or as a ``lax.scan`` over chunks of geoms carrying the running hit
-(CPU), so ``(pixels, geoms)`` is never materialised. Camera rays are separable (column
+scans over chunks of candidate geoms, carrying one packed (distance, candidate) int32 key per
+pixel, so ``(pixels, geoms)`` is never materialised. Camera rays are separable (column
 term + row term + focal term), so a geom-frame ray direction costs three multiply-adds per
 component and pixel. Shading is deferred: only the winning geom of each pixel is gathered.
-``chunk`` (the search strategy) and the table's ``capacity`` are static.
+``chunk`` (candidates per scan step) and the table's ``capacity`` are static.
 
 Ray semantics follow MuJoCo's ``mj_ray`` (checked against the C function in the tests):
 - a ray starting inside a box, sphere or capsule hits its far side (the exit distance);
@@ -131,7 +130,7 @@ def table_axes(table: GeomTable) -> GeomTable:
 
 
 
-def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk="auto"):
+def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk=1):
     """Nearest visible geom along rays from one origin.
 
     Args:
@@ -140,8 +139,7 @@ def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk="auto"):
       table: GeomTable of one room (no room axis).
       origin: (3,) ray origin.
       dirs: (P, 3) unit ray directions.
-      chunk: static search strategy (``envs.raycast_core.nearest``: "auto", "fused", geoms
-        per scan step, or None).
+      chunk: static candidates per scan step (None: each geom type in one broadcast).
 
     Returns:
       ``(dist (P,) float32, inf for a miss; geom_id (P,) int32, -1 for a miss)``.
@@ -205,7 +203,7 @@ def _texture(q, in_face, tex):
     return 1.0 - jnp.clip(contrast, 0.0, 1.0) * pattern
 
 
-def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk="auto"):
+def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=1):
     """Renders one room.
 
     Args:
@@ -214,9 +212,8 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
       table: GeomTable of this room (no room axis).
       pose: (5,) camera pose ``(x, y, z, yaw, pitch)``.
       cfg: static camera configuration.
-      chunk: static search strategy (``envs.raycast_core.nearest``): "auto" (default) is the
-        packed-key reduction ("fused") on GPU and a plain scan over geoms (1) on CPU, the
-        fastest of each in ``cavr bench render --chunks 1,8,fused``.
+      chunk: static candidates per scan step (None: a whole geom type at once); 1 was the
+        fastest on an H100 and on the CPU (``cavr bench render --chunks 1,2,4,8``).
 
     Returns:
       dict with depth (H, W) float32 metres along the ray (``max_range`` on a miss),
@@ -258,7 +255,7 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
 
 
 def render_batch(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig,
-                 chunk="auto"):
+                 chunk=1):
     """Renders B rooms: ``vmap(render, in_axes=(0, 0, table_axes(table), 0, None))``.
 
     Args:

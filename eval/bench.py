@@ -51,10 +51,10 @@ def main(argv) -> int:
     r.add_argument("--batch", type=int, default=64)
     r.add_argument("--resolution", type=int, default=64)
     r.add_argument("--reps", type=int, default=5)
-    r.add_argument("--chunks", default="auto",
-                   help="comma-separated fast-path searches: geoms per scan step, none, fused "
-                        "or auto (fused on GPU, 1 on CPU); each timed with and without the "
-                        "scene's render capacity")
+    r.add_argument("--chunks", default="1",
+                   help="comma-separated fast-path chunk sizes (candidate geoms per scan step; "
+                        "none = a whole type at once), each timed with and without the scene's "
+                        "render capacity")
     r.add_argument("--skip-ref", action="store_true")
     r.add_argument("--json", default=None, help="also write the record here")
     t = sub.add_parser("step", help="room-steps/s of the env step, fast path and reference")
@@ -80,7 +80,7 @@ def main(argv) -> int:
             chunks = tuple(bench_render._chunk(c.strip()) for c in a.chunks.split(","))
         except ValueError:
             from eval.errors import UsageError
-            raise UsageError(f"--chunks takes positive integers, none, fused or auto, got "
+            raise UsageError(f"--chunks takes positive integers or none, got "
                              f"'{a.chunks}'.") from None
         rec = bench_render.run(a.batch, a.resolution, a.reps, chunks, scene_fn=roomr_scene,
                                skip_ref=a.skip_ref)

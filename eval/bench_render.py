@@ -173,7 +173,10 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
 
 
 def _chunk(s: str):
-    return None if s.lower() == "none" else s if s in ("fused", "auto") else int(s)
+    v = None if s.lower() == "none" else int(s)
+    if v is not None and v <= 0:
+        raise ValueError(s)
+    return v
 
 
 def main(argv=None) -> dict:
@@ -182,8 +185,7 @@ def main(argv=None) -> dict:
     p.add_argument("--resolution", type=int, default=64)
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--chunks", type=lambda s: [_chunk(x) for x in s.split(",")], default=[1, 8],
-                   help="comma list of fast-path searches: geoms per scan step, 'none' (whole type "
-                   "at once), 'fused' (packed-key reduction) or 'auto'")
+                   help="comma list of fast-path chunk sizes ('none' = whole type at once)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-ref", action="store_true")
     p.add_argument("--json", type=str, default=None)

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cavr_jax import changes, entities, executor, exploration, features
+from cavr_jax import changes, entities, executor, exploration, features, retrace
 from cavr_jax.geometry import Intrinsics
 from cavr_jax.mapping import MapConfig
 from cavr_jax.matching import MODES as MATCH_MODES
@@ -69,7 +69,7 @@ class EpisodeConfig:
         return E.EnvConfig(self.family, CameraConfig(resolution=self.resolution),
                            render_capacity=self.render_capacity)
 
-    def for_dataset(self, arrays: dict) -> "EpisodeConfig":
+    def for_dataset(self, arrays: dict) -> EpisodeConfig:
         """This config with the renderer's per-type candidate counts of the dataset's rooms
         (exact for every room of `arrays`; see `envs.observe.render_capacity`)."""
         from envs.observe import render_capacity
@@ -171,6 +171,34 @@ def category_labels(cfg: EpisodeConfig, task: E.Task, centroid, valid, qpos, noi
     return jnp.where(valid, jnp.where(flip, rand, label), -1)
 
 
+def _walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, keep: str):
+    """The walkthrough stage: (final env state, agent state, closest distance per object,
+    floor cells seen, per-step records). `keep` (static): "none", "frames" (depth, rgb,
+    pose per step, for the unshuffle's aligned frames) or "record" (frames and figure data).
+    """
+    ecfg, xcfg = cfg.env(), cfg.explore()
+    zero3 = jnp.zeros(3, jnp.float32)
+    xparams = exploration.ExploreParams(params.epsilon_d, task.fields["explore_budget"])
+    walk_fn = exploration.coverage_step if cfg.agent == "coverage" else exploration.explore_step
+
+    def body(carry, _):
+        ws, ag, close, floor = carry
+        obs = ws.obs
+        close, floor = _walkthrough_truth(close, floor, obs, cfg)
+        ag, a = walk_fn(ag, E.agent_view(obs), xparams, xcfg)
+        rec = None if keep == "none" else (obs["depth"], obs["rgb"], obs["pose"])
+        if keep == "record":
+            rec = rec + ({"observation_distance": ag.map.observation_distance,
+                          "obstacle": ag.map.obstacle, "action": a, "done": ws.done},)
+        return (E.step(ecfg, ws, a, zero3), ag, close, floor), rec
+
+    init = (E.reset(ecfg, task, E.WALKTHROUGH), exploration.init_agent_state(xcfg, key),
+            jnp.full(cfg.layout().cap.objects, jnp.inf),
+            jnp.zeros(task.fields["reachable"].shape, bool))
+    (ws, ag, close, floor), rec = jax.lax.scan(body, init, None, length=cfg.walk_steps + 1)
+    return ws, ag, close, floor, rec
+
+
 def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key,
                 record: bool = False):
     """One episode of one room. Returns a dict of metrics and diagnostics (scalars); with
@@ -178,34 +206,15 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     ecfg, xcfg, dcfg = cfg.env(), cfg.explore(), cfg.diff()
     zero3 = jnp.zeros(3, jnp.float32)
     lay = cfg.layout()
-    n_obj = lay.cap.objects
-    xparams = exploration.ExploreParams(params.epsilon_d, task.fields["explore_budget"])
-    walk_fn = exploration.coverage_step if cfg.agent == "coverage" else exploration.explore_step
     key_walk, key_label = jax.random.split(key)
-
-    def walk_body(carry, _):
-        ws, ag, close, floor = carry
-        obs = ws.obs
-        close, floor = _walkthrough_truth(close, floor, obs, cfg)
-        ag, a = walk_fn(ag, E.agent_view(obs), xparams, xcfg)
-        rec = (obs["depth"], obs["rgb"], obs["pose"])
-        if record:
-            rec = rec + ({"observation_distance": ag.map.observation_distance,
-                          "obstacle": ag.map.obstacle, "action": a, "done": ws.done},)
-        return (E.step(ecfg, ws, a, zero3), ag, close, floor), rec
-
-    ws = E.reset(ecfg, task, E.WALKTHROUGH)
-    ag = exploration.init_agent_state(xcfg, key_walk)
-    close0 = jnp.full(n_obj, jnp.inf)
-    floor0 = jnp.zeros(task.fields["reachable"].shape, bool)
-    (ws, ag, close, floor), walk_rec = jax.lax.scan(walk_body, (ws, ag, close0, floor0),
-                                                    None, length=cfg.walk_steps + 1)
+    ws, ag, close, floor, walk_rec = _walkthrough(cfg, params, task, key_walk,
+                                                  "record" if record else "frames")
     wd, wr, wp = walk_rec[:3]
 
     def unsh_body(carry, _):
         us, ag, cloud = carry
         obs = us.obs
-        ag, a = exploration.retrace_step(ag, E.agent_view(obs), xcfg)
+        ag, a = retrace.retrace_step(ag, E.agent_view(obs), xcfg)
         k = ag.align[jnp.maximum(ag.u - 1, 0)]
         kk = jnp.clip(k, 0, wd.shape[0] - 1)
         cloud = changes.update_diff_cloud(
@@ -223,7 +232,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
 
     us = E.reset(ecfg, task, E.UNSHUFFLE)
     start_state = E.final_metric_states(ecfg, us)
-    ag = exploration.start_retrace(ag, xcfg)
+    ag = retrace.start_retrace(ag, xcfg)
     cloud = changes.empty_diff_cloud(dcfg)
     (us, ag, cloud), unsh_rec = jax.lax.scan(unsh_body, (us, ag, cloud), None,
                                              length=cfg.unshuffle_steps + 1)
@@ -325,20 +334,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
 
 def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key):
     """The walkthrough stage alone (for exploration studies): ground-truth diagnostics."""
-    ecfg, xcfg = cfg.env(), cfg.explore()
-    n_obj = cfg.layout().cap.objects
-    xparams = exploration.ExploreParams(params.epsilon_d, task.fields["explore_budget"])
-    walk_fn = exploration.coverage_step if cfg.agent == "coverage" else exploration.explore_step
-
-    def body(carry, _):
-        ws, ag, close, floor = carry
-        close, floor = _walkthrough_truth(close, floor, ws.obs, cfg)
-        ag, a = walk_fn(ag, E.agent_view(ws.obs), xparams, xcfg)
-        return (E.step(ecfg, ws, a, jnp.zeros(3, jnp.float32)), ag, close, floor), None
-
-    init = (E.reset(ecfg, task, E.WALKTHROUGH), exploration.init_agent_state(xcfg, key),
-            jnp.full(n_obj, jnp.inf), jnp.zeros(task.fields["reachable"].shape, bool))
-    (ws, ag, close, floor), _ = jax.lax.scan(body, init, None, length=cfg.walk_steps + 1)
+    ws, _, close, floor, _ = _walkthrough(cfg, params, task, key, "none")
     valid = task.fields["obj_valid"]
     seen = jnp.isfinite(close) & valid
     return {"objects_seen_close": jnp.sum(valid & (close <= params.epsilon_d)),

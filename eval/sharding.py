@@ -127,11 +127,12 @@ class _PerDevice:
     """`jit(shard_map(program))` that first traces `program` once without a mesh (see
     `per_device`); has the jitted function's `__call__` and `lower`."""
 
-    def __init__(self, program, mesh: Mesh, sweep: bool):
+    def __init__(self, program, mesh: Mesh, sweep: bool, packed: bool = False):
         if sweep:
             in_specs, out_specs = (P(), P(), P(AXIS), P(), P(AXIS)), P(None, AXIS)
         else:
-            in_specs, out_specs = (P(), P(AXIS), P(), P(AXIS)), P(AXIS)
+            in_specs = (P(), P(AXIS), P(), P(AXIS))
+            out_specs = P(None, AXIS) if packed else P(AXIS)
         self.program, self.mesh, self.warm = program, mesh, False
         self.fn = jax.jit(jax.shard_map(program, mesh=mesh, in_specs=in_specs,
                                         out_specs=out_specs, check_vma=False))
@@ -155,7 +156,7 @@ class _PerDevice:
         return self.fn(*args)
 
 
-def per_device(program, mesh: Mesh, sweep: bool = False) -> _PerDevice:
+def per_device(program, mesh: Mesh, sweep: bool = False, packed: bool = False) -> _PerDevice:
     """The program run independently on each device of `mesh` (`jax.shard_map`): each device
     vmaps over its own rooms, and nothing is communicated.
 
@@ -166,6 +167,7 @@ def per_device(program, mesh: Mesh, sweep: bool = False) -> _PerDevice:
     works on every room. Here each device's loops stop with its own rooms and `top_k` stays
     local; per room the arithmetic is the same (bitwise equal results on the CPU). `program`
     is `episode_program(cfg)` (or any function of its signature); with `sweep`,
-    `sweep_program(cfg, param)`. Inputs placed with `placer` / `sweep_placer(mesh)` (rooms
-    split), outputs sharded along the rooms axis."""
-    return _PerDevice(program, mesh, sweep)
+    `sweep_program(cfg, param)`; with `packed`, `sweep.packed_sweep_program(cfg, param)`
+    (the episode program's signature, outputs (V, B)). Inputs placed with `placer` /
+    `sweep_placer(mesh)` (rooms split), outputs sharded along the rooms axis."""
+    return _PerDevice(program, mesh, sweep, packed)

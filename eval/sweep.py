@@ -47,11 +47,15 @@ def value_label(param: str, v) -> str:
 
 
 @functools.lru_cache(maxsize=None)
-def packed_sweep_program(cfg: EP.EpisodeConfig, param: str):
+def packed_sweep_program(cfg: EP.EpisodeConfig, param: str, mesh=None):
     """The sweep program with the episode program's signature: ((values, params), tasks, enc,
-    keys) -> dict of (V, B)."""
+    keys) -> dict of (V, B). On a `mesh` of several devices each device runs its own rooms
+    for every value (`sharding.per_device`: no collectives)."""
     prog = EP.sweep_program(cfg, param)
-    return jax.jit(lambda pv, tasks, enc, keys: prog(pv[0], pv[1], tasks, enc, keys))
+    packed = jax.jit(lambda pv, tasks, enc, keys: prog(pv[0], pv[1], tasks, enc, keys))
+    if mesh is not None and mesh.devices.size > 1:
+        return sharding.per_device(packed, mesh, packed=True)
+    return packed
 
 
 def sweep_rows(arrays, param, values, rows, out) -> list[dict]:
@@ -122,7 +126,7 @@ def run(args) -> int:
     dtype = jnp.asarray(getattr(params, args.param)).dtype
     pv = (jnp.asarray(values, dtype), params)
     part_dir = os.path.join(args.out, "partial")
-    timing = run_batches(packed_sweep_program(cfg, args.param), pv, arrays, n, args.batch,
+    timing = run_batches(packed_sweep_program(cfg, args.param, mesh), pv, arrays, n, args.batch,
                          args.seed, enc_params, part_dir,
                          functools.partial(sweep_rows, arrays, args.param, values),
                          desc=f"sweep {args.param} x{len(values)}", place=sharding.placer(mesh))

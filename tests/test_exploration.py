@@ -15,6 +15,7 @@ import pytest
 
 from cavr_jax import actions as A
 from cavr_jax import exploration as X
+from cavr_jax import retrace as R
 from cavr_jax.geometry import Intrinsics, depth_to_world
 from cavr_jax.mapping import MapConfig
 from cavr_jax.planning import LatticeConfig
@@ -239,11 +240,11 @@ def test_retrace_aligns_and_skips_blocked_pose(rooms, car):
     walk2 = jax.tree.map(lambda x: x[idx], walk)
 
     def one(ag, room_u, p):
-        env, ag = F.reset(room_u, p, HW), X.start_retrace(ag, CFG)
+        env, ag = F.reset(room_u, p, HW), R.start_retrace(ag, CFG)
 
         def body(carry, _):
             env, ag = carry
-            ag, a = X.retrace_step(ag, F.obs(env), CFG)
+            ag, a = R.retrace_step(ag, F.obs(env), CFG)
             return (F.step(room_u, env, a, HW), ag), (a, env.pose)
 
         (_, ag), out = jax.lax.scan(body, (env, ag), None, length=CFG.retrace_budget + 1)

@@ -128,7 +128,7 @@ def scene():
 
 _raycast = jax.jit(raycast, static_argnames="chunk")
 _render = jax.jit(render, static_argnames="chunk")
-SEARCHES = [1, "fused"]  # scan over geoms (CPU default), packed-key reduction (GPU default)
+SEARCHES = [1, None]  # one candidate per scan step (default), a whole type at once
 
 
 @pytest.mark.parametrize("chunk", SEARCHES)
@@ -304,7 +304,7 @@ def test_rays_from_inside_geoms(scene, chunk):
     np.testing.assert_array_equal(np.asarray(out["geom_id"]), ids_c)
 
 
-@pytest.mark.parametrize("chunk", [4, None, "fused"])
+@pytest.mark.parametrize("chunk", [4, None])
 def test_chunked_broadcast_matches_scan(scene, chunk):
     m_c, _, table, _ = scene
     d = _forward(m_c, QPOS[1])

@@ -92,6 +92,17 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
                          "rows": ev.episode_rows(arrays, [0, 1, 2, 3],
                                                  {{k: np.asarray(v) for k, v in out.items()}})}}
         res["inputs"] = len(inputs[1].start_qpos.sharding.device_set)
+        # `cavr sweep` / `cavr ablate` on several devices: the packed sweep program per
+        # device; one value (the default epsilon_d) gives the eval's rows
+        from eval import sweep as SW
+        import jax.numpy as jnp
+        pv = (jnp.asarray([float(params.epsilon_d)], jnp.float32), params)
+        prog = SW.packed_sweep_program(cfg, "epsilon_d", mesh)
+        out = prog(*sharding.placer(mesh)((pv,) + inputs[1:]))
+        res["sweep"] = {{"devices": len(sharding.mesh_devices(out)),
+                         "shards": len(out["success"].addressable_shards),
+                         "rows": ev.episode_rows(arrays, [0, 1, 2, 3],
+                                                 {{k: np.asarray(v)[0] for k, v in out.items()}})}}
         print(json.dumps(res))
     """)
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env4)
@@ -100,7 +111,7 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
     assert got["inputs"] == 4
     with open(d1 / "episodes.csv") as fh:
         want = list(csv.DictReader(fh))
-    for name in ("per_device",):
+    for name in ("per_device", "sweep"):
         assert got[name]["devices"] == 4 and got[name]["shards"] == 4, name
         exact = [json.dumps({k: float(v) for k, v in row.items()}) for row in got[name]["rows"]]
         assert exact == [json.dumps({k: float(v) for k, v in row.items()}) for row in want], name
