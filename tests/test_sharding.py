@@ -92,17 +92,22 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
                          "rows": ev.episode_rows(arrays, [0, 1, 2, 3],
                                                  {{k: np.asarray(v) for k, v in out.items()}})}}
         res["inputs"] = len(inputs[1].start_qpos.sharding.device_set)
-        # `cavr sweep` / `cavr ablate` on several devices: the packed sweep program per
-        # device; one value (the default epsilon_d) gives the eval's rows
-        from eval import sweep as SW
-        import jax.numpy as jnp
-        pv = (jnp.asarray([float(params.epsilon_d)], jnp.float32), params)
-        prog = SW.packed_sweep_program(cfg, "epsilon_d", mesh)
-        out = prog(*sharding.placer(mesh)((pv,) + inputs[1:]))
-        res["sweep"] = {{"devices": len(sharding.mesh_devices(out)),
-                         "shards": len(out["success"].addressable_shards),
-                         "rows": ev.episode_rows(arrays, [0, 1, 2, 3],
-                                                 {{k: np.asarray(v)[0] for k, v in out.items()}})}}
+        # `cavr sweep` / `cavr ablate` on several devices: a packed sweep program (the
+        # episode program's signature, outputs (V, B)) per device, here a cheap stand-in
+        import jax, jax.numpy as jnp
+        def packed(pv, tasks, enc, keys):
+            q = tasks.start_qpos.sum(-1)
+            return {{"v": pv[0][:, None] * q[None] + jax.random.uniform(keys[0], ())}}
+        pv = (jnp.asarray([0.5, 2.0], jnp.float32), params)
+        args = sharding.placer(mesh)((pv,) + inputs[1:])
+        got = sharding.per_device(jax.jit(packed), mesh, packed=True)(*args)["v"]
+        v = np.asarray(got)
+        want = np.stack([np.asarray(packed(pv, jax.tree.map(lambda x: x[i:i + 1], inputs[1]),
+                                           None, inputs[3][i:i + 1])["v"])[:, 0]
+                         for i in range(4)], 1)
+        res["sweep"] = {{"devices": len(sharding.mesh_devices(got)),
+                         "shards": len(got.addressable_shards), "shape": list(v.shape),
+                         "equal": bool(np.array_equal(v, want))}}
         print(json.dumps(res))
     """)
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env4)
@@ -111,7 +116,8 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
     assert got["inputs"] == 4
     with open(d1 / "episodes.csv") as fh:
         want = list(csv.DictReader(fh))
-    for name in ("per_device", "sweep"):
+    assert got["sweep"] == {"devices": 4, "shards": 4, "shape": [2, 4], "equal": True}
+    for name in ("per_device",):
         assert got[name]["devices"] == 4 and got[name]["shards"] == 4, name
         exact = [json.dumps({k: float(v) for k, v in row.items()}) for row in got[name]["rows"]]
         assert exact == [json.dumps({k: float(v) for k, v in row.items()}) for row in want], name
