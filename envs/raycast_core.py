@@ -13,11 +13,12 @@ are numbered in type order (plane, sphere, capsule, box) and geom order.
 Search: a ``lax.scan`` over chunks of ``chunk`` candidates of one type carries one int32
 *key* per pixel: the hit distance's float bits (for t >= 0 the float order is the integer
 order) with the low ``b = ceil(log2 N)`` bits replaced by the candidate number, so the
-running nearest hit is one integer ``min`` and the carry is 4 bytes a pixel (the search is
-bound by reading and writing that carry: measured on an H100, see the README). At the end the
-winner's distance is recomputed exactly, one test per pixel and type, so depth is exact; only
-two surfaces whose distances agree to about ``2^(b - 24)`` relative may swap their order
-(the lower candidate number wins exact ties, as ``argmin`` would).
+running nearest hit is one integer ``min`` and the carry is 4 bytes a pixel (the previous
+float distance + int id carry was bound by that traffic on an H100, see the README). The
+distance returned is the key's, rounded to the middle of its bin: within ``2^(b - 24)``
+relative of the exact one (``b = 7``: 0.04 mm at 10 m). Two surfaces closer than that may
+swap order; exact ties go to the lower candidate number, as ``argmin`` would. (An exact
+re-test of each pixel's winner cost 25% more episode compile time on the CPU; dropped.)
 """
 
 from __future__ import annotations
@@ -50,12 +51,6 @@ def _dirs(terms, a_k, bshape):
         + terms[1] * a_k[:, 1, a].reshape(bshape)
         for a in range(3)
     )
-
-
-def _pixel_dirs(terms, a_p):
-    """Local direction components at each pixel from per-pixel coefficients a_p (*pix, 3, 3)."""
-    return tuple((terms[0] * a_p[..., 0, a] + terms[2] * a_p[..., 2, a]) + terms[1] * a_p[..., 1, a]
-                 for a in range(3))
 
 
 def _keys(typ, o, a, s, vis, num, terms, norm2, bshape, mask):
@@ -125,16 +120,8 @@ def nearest(geom_xpos, geom_xmat, table, origin, basis, terms, norm2, pix_shape,
         else:
             key, _ = lax.scan(body, key, xs)
     hit = key != NO_HIT
-    win = key & mask
-    t = jnp.full(pix_shape, jnp.inf, jnp.float32)
-    gid = jnp.full(pix_shape, -1, jnp.int32)
-    for typ, ids, o_g, a_g, s_g, _, first in groups:  # exact distance of each pixel's winner
-        n = o_g.shape[0]
-        mine = hit & (win >= first) & (win < first + n)
-        j = jnp.clip(win - first, 0, n - 1)
-        pick = lambda x, j=j: tuple(x[:, i][j] for i in range(3))
-        t_w = HIT[typ](pick(o_g), _pixel_dirs(terms, a_g[j]), pick(s_g), norm2)
-        t = jnp.where(mine, t_w, t)
-        gid = jnp.where(mine, ids[j], gid)
-    # materialise: else XLA may fuse (and so repeat) the recomputation into every consumer
-    return lax.optimization_barrier((t, gid))
+    # The key's distance: the float with the candidate bits replaced by the middle of their
+    # range (a bin of 2^b ulps never straddles an exponent, so this is the bin's midpoint).
+    t = lax.bitcast_convert_type((key & ~mask) | ((mask + 1) >> 1), jnp.float32)
+    ids = jnp.concatenate([g[1] for g in groups])
+    return jnp.where(hit, t, jnp.inf), jnp.where(hit, ids[jnp.minimum(key & mask, total - 1)], -1)

@@ -56,6 +56,10 @@ def main(argv) -> int:
                         "none = a whole type at once), each timed with and without the scene's "
                         "render capacity")
     r.add_argument("--skip-ref", action="store_true")
+    r.add_argument("--phases", action="store_true",
+                   help="instead: time the nearest-hit search and the whole render apart "
+                        "(first --chunks value, with the render capacity), with XLA's cost "
+                        "analysis")
     r.add_argument("--json", default=None, help="also write the record here")
     t = sub.add_parser("step", help="room-steps/s of the env step, fast path and reference")
     t.add_argument("--batch", type=int, default=64)
@@ -82,8 +86,12 @@ def main(argv) -> int:
             from eval.errors import UsageError
             raise UsageError(f"--chunks takes positive integers or none, got "
                              f"'{a.chunks}'.") from None
-        rec = bench_render.run(a.batch, a.resolution, a.reps, chunks, scene_fn=roomr_scene,
-                               skip_ref=a.skip_ref)
+        if a.phases:
+            rec = bench_render.phases(a.batch, a.resolution, chunks[0], a.reps,
+                                      scene_fn=roomr_scene)
+        else:
+            rec = bench_render.run(a.batch, a.resolution, a.reps, chunks, scene_fn=roomr_scene,
+                                   skip_ref=a.skip_ref)
     rec["scene"] = "roomr template (generated val scenes)"
     print(json.dumps(rec))
     if a.json:

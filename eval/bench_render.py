@@ -172,6 +172,55 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
     return rec
 
 
+def phases(batch: int, resolution: int, chunk, reps: int = 5, scene_fn=default_scene,
+           seed: int = 0) -> dict:
+    """Where a frame's time goes: the nearest-hit search alone and the whole render (shading
+    and outputs = render - search), each jitted and timed on its own, plus XLA's cost
+    analysis (flops, bytes accessed) of each program. Uses the scene's render capacity when
+    it has one."""
+    from envs.render import _grid_cast, render, table_axes
+
+    scene = scene_fn(batch, seed)
+    cfg = CameraConfig(resolution=resolution)
+    mx = mjx.put_model(scene.model)
+    d0 = mjx.make_data(mx)
+    data = jax.jit(jax.vmap(lambda q: mjx.kinematics(mx, d0.replace(qpos=q))))(
+        jnp.asarray(scene.qpos, jnp.float32))
+    size = None if scene.geom_size is None else jnp.asarray(scene.geom_size, jnp.float32)
+    table = dataclasses.replace(
+        geom_table_from_model(scene.model, texture=scene.texture, active=scene.active,
+                              size=size), capacity=scene.capacity)
+    poses = jnp.asarray(scene.poses, jnp.float32)
+    axes = (0, 0, table_axes(table), 0)
+
+    programs = {
+        "search": lambda xp, xm, tb, p: _grid_cast(xp, xm, tb, p, cfg, chunk)[:2],
+        "render": lambda xp, xm, tb, p: render(xp, xm, tb, p, cfg, chunk=chunk),
+    }
+    dev = jax.devices()[0]
+    rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
+           "resolution": resolution, "chunk": chunk, "reps": reps, "jax": jax.__version__,
+           "capacity": None if scene.capacity is None else list(scene.capacity), "phases": {}}
+    args = (data.geom_xpos, data.geom_xmat, table, poses)
+    for name, fn in programs.items():
+        prog = jax.jit(jax.vmap(fn, in_axes=axes))
+        first, med = _time(prog, args, reps)
+        cost = prog.lower(*args).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        rec["phases"][name] = {
+            "median_s": med, "fps": batch / med, "first_s": first,
+            "flops": None if not cost else cost.get("flops"),
+            "bytes_accessed": None if not cost else cost.get("bytes accessed")}
+    ph = rec["phases"]
+    rec["share"] = {"search": ph["search"]["median_s"] / ph["render"]["median_s"],
+                    "shading": 1.0 - ph["search"]["median_s"] / ph["render"]["median_s"]}
+    for name, p in ph.items():
+        if p["flops"] and p["median_s"]:
+            p["achieved_tflops"] = p["flops"] / p["median_s"] / 1e12
+            p["achieved_tb_per_s"] = (p["bytes_accessed"] or 0) / p["median_s"] / 1e12
+    return rec
+
+
 def _chunk(s: str):
     v = None if s.lower() == "none" else int(s)
     if v is not None and v <= 0:

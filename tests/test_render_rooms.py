@@ -175,6 +175,9 @@ def test_render_capacity_skips_parked_geoms_and_changes_nothing(roomr_small):
         full, culled = (jax.jit(jax.vmap(functools.partial(one, capacity=c, chunk=chunk)))(
             batch, q, jnp.asarray(poses)) for c in (None, cap))
         np.testing.assert_array_equal(np.asarray(culled["geom_id"]), np.asarray(full["geom_id"]))
+        # depth: within the key's bin, 2^(b - 24) relative with b = 8 bits for 178 geoms
         np.testing.assert_allclose(np.asarray(culled["depth"]), np.asarray(full["depth"]),
-                                   rtol=2e-6)
-        np.testing.assert_array_equal(np.asarray(culled["rgb"]), np.asarray(full["rgb"]))
+                                   rtol=2.0 ** -16)
+        # colour: rounding to uint8 (and a texture stripe edge) may flip a few values
+        diff = np.abs(np.asarray(culled["rgb"], int) - np.asarray(full["rgb"], int))
+        assert (diff == 0).mean() > 0.99 and (diff <= 1).mean() > 0.995
