@@ -132,11 +132,8 @@ def _time(fn, args, reps: int) -> tuple[float, float]:
     return first, statistics.median(times)
 
 
-def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=default_scene,
-        seed: int = 0, skip_ref: bool = False) -> dict:
-    """Times both paths on one batch; returns the result record."""
-    scene = scene_fn(batch, seed)
-    cfg = CameraConfig(resolution=resolution)
+def _prepared(scene: BenchScene):
+    """(mjx model, batched kinematics data, geom table without capacity, sizes, poses)."""
     mx = mjx.put_model(scene.model)
     d0 = mjx.make_data(mx)
     data = jax.jit(jax.vmap(lambda q: mjx.kinematics(mx, d0.replace(qpos=q))))(
@@ -144,7 +141,15 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
     size = None if scene.geom_size is None else jnp.asarray(scene.geom_size, jnp.float32)
     table = geom_table_from_model(scene.model, texture=scene.texture, active=scene.active,
                                   size=size)
-    poses = jnp.asarray(scene.poses, jnp.float32)
+    return mx, data, table, size, jnp.asarray(scene.poses, jnp.float32)
+
+
+def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=default_scene,
+        seed: int = 0, skip_ref: bool = False) -> dict:
+    """Times both paths on one batch; returns the result record."""
+    scene = scene_fn(batch, seed)
+    cfg = CameraConfig(resolution=resolution)
+    mx, data, table, size, poses = _prepared(scene)
     dev = jax.devices()[0]
     rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
            "resolution": resolution, "ngeom": int(scene.model.ngeom), "reps": reps,
@@ -182,15 +187,8 @@ def phases(batch: int, resolution: int, chunk, reps: int = 5, scene_fn=default_s
 
     scene = scene_fn(batch, seed)
     cfg = CameraConfig(resolution=resolution)
-    mx = mjx.put_model(scene.model)
-    d0 = mjx.make_data(mx)
-    data = jax.jit(jax.vmap(lambda q: mjx.kinematics(mx, d0.replace(qpos=q))))(
-        jnp.asarray(scene.qpos, jnp.float32))
-    size = None if scene.geom_size is None else jnp.asarray(scene.geom_size, jnp.float32)
-    table = dataclasses.replace(
-        geom_table_from_model(scene.model, texture=scene.texture, active=scene.active,
-                              size=size), capacity=scene.capacity)
-    poses = jnp.asarray(scene.poses, jnp.float32)
+    _, data, table, _, poses = _prepared(scene)
+    table = dataclasses.replace(table, capacity=scene.capacity)
     axes = (0, 0, table_axes(table), 0)
 
     programs = {

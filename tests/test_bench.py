@@ -17,6 +17,12 @@ def test_bench_render_and_step_write_json(tmp_path):
     rec = _bench(tmp_path, "render", "--batch", "2", "--resolution", "8", "--reps", "1")
     assert rec["fast_fps"] > 0 and rec["ref_fps"] > 0 and rec["ratio"] > 0
     assert rec["batch"] == 2 and rec["resolution"] == 8 and "device" in rec
+    assert set(rec["fast"]) == {"1", "1+cap"} and len(rec["capacity"]) == 4
+    rec = _bench(tmp_path, "render", "--batch", "2", "--resolution", "8", "--reps", "1",
+                 "--chunks", "4", "--phases")
+    assert set(rec["phases"]) == {"search", "render"} and rec["chunk"] == 4
+    assert rec["phases"]["render"]["flops"] > rec["phases"]["search"]["flops"] > 0
+    assert abs(rec["share"]["search"] + rec["share"]["shading"] - 1.0) < 1e-9
     rec = _bench(tmp_path, "step", "--batch", "2", "--resolution", "8", "--reps", "1")
     assert rec["fast"]["room_steps_per_s"] > 0 and rec["ref"]["room_steps_per_s"] > 0
 
@@ -25,3 +31,7 @@ def test_bench_bad_input(tmp_path):
     r = subprocess.run([sys.executable, "-m", "eval.cli", "bench", "render", "--batch", "0"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "must be positive" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "eval.cli", "bench", "render", "--chunks", "0,x"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--chunks takes positive integers" in r.stderr
+    assert "Traceback" not in r.stderr
