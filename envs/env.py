@@ -53,12 +53,16 @@ class EnvConfig:
         only, RGB black; the reference for benchmarks).
       render_capacity: static per-type candidate counts of the fast renderer
         (`observe.render_capacity` of the rooms to be run), or None to test every geom.
+      ray_chunk: candidates per scan step of the step's few visibility and placement rays
+        (one per object slot, or one); None (default) tests a whole geom type in one
+        broadcast instead of one sequential scan step (on a GPU, one kernel) per geom.
     """
 
     family: str = "roomr"
     camera: CameraConfig = CameraConfig(resolution=64)
     renderer: str = "fast"
     render_capacity: tuple[int, ...] | None = None
+    ray_chunk: int | None = None
 
 
 @struct.dataclass
@@ -185,7 +189,7 @@ def _in_view(cam, pose, xpos, xmat, table, centres, geom_map, radius, cfg: EnvCo
     v = centres - cam
     dist = jnp.linalg.norm(v, axis=-1)
     dirs = v / jnp.maximum(dist, 1e-6)[:, None]
-    t, gid = raycast(xpos, xmat, table, cam, dirs)
+    t, gid = raycast(xpos, xmat, table, cam, dirs, chunk=cfg.ray_chunk)
     owner = jnp.where(gid >= 0, jnp.asarray(geom_map)[jnp.maximum(gid, 0)], -1)
     k = jnp.arange(centres.shape[0])
     clear = (owner == k) | (t >= dist - radius)
@@ -267,12 +271,13 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     gp = goal_pos[h]
     to_goal = gp - cam
     dist_goal = jnp.linalg.norm(to_goal)
-    t_goal, _ = raycast(xpos, xmat, table, cam, (to_goal / jnp.maximum(dist_goal, 1e-6))[None])
+    t_goal, _ = raycast(xpos, xmat, table, cam, (to_goal / jnp.maximum(dist_goal, 1e-6))[None],
+                        chunk=cfg.ray_chunk)
     goal_visible = t_goal[0] >= dist_goal - jnp.max(half[h]) - 0.05
     snap = ((jnp.linalg.norm(point - gp) <= SNAP_RADIUS) & goal_visible
             & (jnp.linalg.norm(gp[:2] - cam[:2]) <= REACH))
     t_down, _ = raycast(xpos, xmat, table, point + jnp.array([0.0, 0.0, 0.05]),
-                        jnp.array([[0.0, 0.0, -1.0]]))
+                        jnp.array([[0.0, 0.0, -1.0]]), chunk=cfg.ray_chunk)
     surface_z = point[2] + 0.05 - t_down[0]
     rest = jnp.concatenate([jnp.array([point[0], point[1], surface_z + half[h, 2] + 0.002]),
                             state.held_quat])

@@ -122,9 +122,13 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool) -> dict:
     rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
            "resolution": resolution, "reps": reps, "jax": jax.__version__,
            "render_capacity": list(cap)}
-    for name in ("fast",) + (() if skip_ref else ("ref",)):
-        cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer=name,
-                          render_capacity=cap if name == "fast" else None)
+    variants = {"fast": {}, "fast_scan_rays": {"ray_chunk": 1}}  # ray_chunk: see EnvConfig
+    if not skip_ref:
+        variants["ref"] = {}
+    for name, extra in variants.items():
+        renderer = "ref" if name == "ref" else "fast"
+        cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer=renderer,
+                          render_capacity=cap if renderer == "fast" else None, **extra)
         reset, step = E.batched(cfg)
         s = reset(tasks, jnp.ones(batch, jnp.int32))
         first, med = bench_render._time(step, (s, acts, pts), reps)

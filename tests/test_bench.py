@@ -25,6 +25,7 @@ def test_bench_render_and_step_write_json(tmp_path):
     assert abs(rec["share"]["search"] + rec["share"]["shading"] - 1.0) < 1e-9
     rec = _bench(tmp_path, "step", "--batch", "2", "--resolution", "8", "--reps", "1")
     assert rec["fast"]["room_steps_per_s"] > 0 and rec["ref"]["room_steps_per_s"] > 0
+    assert rec["fast_scan_rays"]["room_steps_per_s"] > 0
 
 
 def test_bench_bad_input(tmp_path):
