@@ -75,32 +75,15 @@ def nearest(geom_xpos, geom_xmat, table, origin, basis, terms, norm2, pix_shape,
     Returns:
       (t pix_shape float32, inf on a miss; geom id pix_shape int32, -1 on a miss).
     """
-    pos = jnp.asarray(geom_xpos, jnp.float32)
-    rot = jnp.asarray(geom_xmat, jnp.float32).reshape(-1, 3, 3)
-    basis = jnp.asarray(basis, jnp.float32)
-    visible = table.active & (table.rgba[:, 3] != 0)
-    o_world = jnp.asarray(origin, jnp.float32) - pos
     bshape = (-1,) + (1,) * len(pix_shape)
-    groups = []  # (type, ids, local origins, direction coefficients, sizes, visible, first)
-    total = 0
-    for typ in SUPPORTED_TYPES:
-        ids, n = _candidates(table, visible, typ)
-        if n == 0:
-            continue
-        r = rot[ids]
-        if typ == SPHERE:  # spheres need no rotation: world frame
-            o_g, a_g = o_world[ids], jnp.broadcast_to(basis, (n, 3, 3))
-        else:
-            o_g = jnp.einsum("kcl,kc->kl", r, o_world[ids])  # world->local, once per frame
-            a_g = jnp.einsum("bc,kcl->kbl", basis, r)
-        groups.append((typ, ids, o_g, a_g, table.size[ids], visible[ids], total))
-        total += n
+    groups, total = candidate_groups(geom_xpos, geom_xmat, table, origin, basis)
     if total == 0:
         return jnp.full(pix_shape, jnp.inf, jnp.float32), jnp.full(pix_shape, -1, jnp.int32)
-    mask = np.int32((1 << max(1, int(np.ceil(np.log2(total))))) - 1)
+    mask = key_mask(total)
     key = jnp.full(pix_shape, NO_HIT, jnp.int32)
-    for typ, _, o_g, a_g, s_g, v_g, first in groups:
-        n = o_g.shape[0]
+    for g in groups:
+        typ, o_g, a_g, s_g, v_g, first, n = (g[k] for k in ("type", "o", "a", "s", "vis",
+                                                             "first", "n"))
         k = n if chunk is None else min(int(chunk), n)
         n_chunks = -(-n // k)
         pad = n_chunks * k - n
@@ -119,9 +102,45 @@ def nearest(geom_xpos, geom_xmat, table, origin, basis, terms, norm2, pix_shape,
             key, _ = body(key, tuple(x[0] for x in xs))
         else:
             key, _ = lax.scan(body, key, xs)
+    return decode(key, jnp.concatenate([g["ids"] for g in groups]), mask)
+
+
+def key_mask(total: int) -> np.int32:
+    """The candidate-number bits of a key for `total` candidates."""
+    return np.int32((1 << max(1, int(np.ceil(np.log2(total))))) - 1)
+
+
+def decode(key, ids, mask):
+    """(t, geom id) of packed keys: the key's distance is the float with the candidate bits
+    replaced by the middle of their range (a bin of 2^b ulps never straddles an exponent, so
+    this is the bin's midpoint); inf and -1 where nothing was hit."""
     hit = key != NO_HIT
-    # The key's distance: the float with the candidate bits replaced by the middle of their
-    # range (a bin of 2^b ulps never straddles an exponent, so this is the bin's midpoint).
     t = lax.bitcast_convert_type((key & ~mask) | ((mask + 1) >> 1), jnp.float32)
-    ids = jnp.concatenate([g[1] for g in groups])
-    return jnp.where(hit, t, jnp.inf), jnp.where(hit, ids[jnp.minimum(key & mask, total - 1)], -1)
+    num = jnp.minimum(key & mask, ids.shape[0] - 1)
+    return jnp.where(hit, t, jnp.inf), jnp.where(hit, ids[num], -1)
+
+
+def candidate_groups(geom_xpos, geom_xmat, table, origin, basis):
+    """Per geom type with candidates: a dict of its geom ids (n,), per-frame local origins
+    (n, 3), direction coefficients A (n, 3, 3), sizes (n, 3), visibility (n,), the number of
+    its first candidate and n; and the total number of candidates."""
+    pos = jnp.asarray(geom_xpos, jnp.float32)
+    rot = jnp.asarray(geom_xmat, jnp.float32).reshape(-1, 3, 3)
+    basis = jnp.asarray(basis, jnp.float32)
+    visible = table.active & (table.rgba[:, 3] != 0)
+    o_world = jnp.asarray(origin, jnp.float32) - pos
+    groups, total = [], 0
+    for typ in SUPPORTED_TYPES:
+        ids, n = _candidates(table, visible, typ)
+        if n == 0:
+            continue
+        r = rot[ids]
+        if typ == SPHERE:  # spheres need no rotation: world frame
+            o_g, a_g = o_world[ids], jnp.broadcast_to(basis, (n, 3, 3))
+        else:
+            o_g = jnp.einsum("kcl,kc->kl", r, o_world[ids])  # world->local, once per frame
+            a_g = jnp.einsum("bc,kcl->kbl", basis, r)
+        groups.append({"type": typ, "ids": ids, "o": o_g, "a": a_g, "s": table.size[ids],
+                       "vis": visible[ids], "first": total, "n": n})
+        total += n
+    return groups, total

@@ -167,8 +167,17 @@ def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
     fpx = jnp.float32(cfg.focal_px)
     dworld = tuple(xj * right[a] + yi * up[a] + fpx * fwd[a] for a in range(3))
     norm2 = xj * xj + yi * yi + fpx * fpx
-    t, gid = nearest(geom_xpos, geom_xmat, table, pose[:3], jnp.stack([right, up, fwd]),
-                     (xj, yi, fpx), norm2, (h, w), chunk)
+    basis = jnp.stack([right, up, fwd])
+    if chunk == "pallas":  # experimental: one Pallas kernel (envs.raycast_pallas)
+        from envs.raycast_core import decode
+        from envs.raycast_pallas import grid_keys
+
+        key, ids, mask = grid_keys(geom_xpos, geom_xmat, table, pose[:3], basis, h, w,
+                                   cfg.focal_px)
+        t, gid = decode(key, ids, mask)
+    else:
+        t, gid = nearest(geom_xpos, geom_xmat, table, pose[:3], basis, (xj, yi, fpx), norm2,
+                         (h, w), chunk)
     norm = jnp.sqrt(norm2)
     dirs = jnp.stack(dworld, axis=-1) / norm[..., None]
     return t * norm, gid, dirs
@@ -212,8 +221,10 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
       table: GeomTable of this room (no room axis).
       pose: (5,) camera pose ``(x, y, z, yaw, pitch)``.
       cfg: static camera configuration.
-      chunk: static candidates per scan step (None: a whole geom type at once); 1 was the
-        fastest on an H100 and on the CPU (``cavr bench render --chunks 1,2,4,8``).
+      chunk: static candidates per scan step (None: a whole geom type at once; "pallas":
+        the experimental one-kernel search of ``envs.raycast_pallas``, interpret mode off the
+        GPU). On an H100 4 rendered fastest of 1 and 4, on the CPU 1
+        (``cavr bench render --chunks 1,4``).
 
     Returns:
       dict with depth (H, W) float32 metres along the ray (``max_range`` on a miss),

@@ -53,8 +53,8 @@ def main(argv) -> int:
     r.add_argument("--reps", type=int, default=5)
     r.add_argument("--chunks", default="1",
                    help="comma-separated fast-path chunk sizes (candidate geoms per scan step; "
-                        "none = a whole type at once), each timed with and without the scene's "
-                        "render capacity")
+                        "none = a whole type at once; pallas = the experimental one-kernel "
+                        "search), each timed with and without the scene's render capacity")
     r.add_argument("--skip-ref", action="store_true")
     r.add_argument("--phases", action="store_true",
                    help="instead: time the nearest-hit search and the whole render apart "
@@ -84,7 +84,7 @@ def main(argv) -> int:
             chunks = tuple(bench_render._chunk(c.strip()) for c in a.chunks.split(","))
         except ValueError:
             from eval.errors import UsageError
-            raise UsageError(f"--chunks takes positive integers or none, got "
+            raise UsageError(f"--chunks takes positive integers, none or pallas, got "
                              f"'{a.chunks}'.") from None
         if a.phases:
             rec = bench_render.phases(a.batch, a.resolution, chunks[0], a.reps,

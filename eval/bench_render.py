@@ -220,6 +220,8 @@ def phases(batch: int, resolution: int, chunk, reps: int = 5, scene_fn=default_s
 
 
 def _chunk(s: str):
+    if s.lower() == "pallas":
+        return "pallas"
     v = None if s.lower() == "none" else int(s)
     if v is not None and v <= 0:
         raise ValueError(s)

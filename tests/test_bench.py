@@ -34,5 +34,5 @@ def test_bench_bad_input(tmp_path):
     assert r.returncode == 2 and "must be positive" in r.stderr and "Traceback" not in r.stderr
     r = subprocess.run([sys.executable, "-m", "eval.cli", "bench", "render", "--chunks", "0,x"],
                        capture_output=True, text=True)
-    assert r.returncode == 2 and "--chunks takes positive integers" in r.stderr
+    assert r.returncode == 2 and "--chunks takes positive integers, none or pallas" in r.stderr
     assert "Traceback" not in r.stderr

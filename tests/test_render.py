@@ -129,6 +129,7 @@ def scene():
 _raycast = jax.jit(raycast, static_argnames="chunk")
 _render = jax.jit(render, static_argnames="chunk")
 SEARCHES = [1, None]  # one candidate per scan step (default), a whole type at once
+GRID_SEARCHES = SEARCHES + ["pallas"]  # and the experimental kernel (interpret mode here)
 
 
 @pytest.mark.parametrize("chunk", SEARCHES)
@@ -197,7 +198,7 @@ def test_wall_depth_and_backprojection(scene):
 
 
 @pytest.mark.parametrize("qpos", QPOS, ids=["closed", "open"])
-@pytest.mark.parametrize("chunk", SEARCHES)
+@pytest.mark.parametrize("chunk", GRID_SEARCHES)
 def test_depth_matches_mj_ray(scene, qpos, chunk):
     m_c, _, table, ref = scene
     d = _forward(m_c, qpos)
@@ -275,7 +276,7 @@ def test_geoms_with_materials():
                                [[0.1, 0.2, 0.3, 1.0], [0.5, 0.5, 0.5, 1.0]], atol=1e-7)
 
 
-@pytest.mark.parametrize("chunk", SEARCHES)
+@pytest.mark.parametrize("chunk", GRID_SEARCHES)
 def test_rays_from_inside_geoms(scene, chunk):
     """mj_ray semantics: inside a box/sphere/capsule the far side is hit; planes one-sided."""
     m_c, _, table, _ = scene
@@ -304,7 +305,7 @@ def test_rays_from_inside_geoms(scene, chunk):
     np.testing.assert_array_equal(np.asarray(out["geom_id"]), ids_c)
 
 
-@pytest.mark.parametrize("chunk", [4, None])
+@pytest.mark.parametrize("chunk", [4, None, "pallas"])
 def test_chunked_broadcast_matches_scan(scene, chunk):
     m_c, _, table, _ = scene
     d = _forward(m_c, QPOS[1])

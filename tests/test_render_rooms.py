@@ -171,7 +171,7 @@ def test_render_capacity_skips_parked_geoms_and_changes_nothing(roomr_small):
     q = jnp.asarray(np.stack([f["start_qpos"] for f in fs]), jnp.float32)
     poses = np.stack([observe.agent_pose(f["agent_start"]) for f in fs])
     poses[:, 3] += np.arange(len(eps)) * np.pi / 2
-    for chunk in (1, None):
+    for chunk in (1, None, "pallas"):
         full, culled = (jax.jit(jax.vmap(functools.partial(one, capacity=c, chunk=chunk)))(
             batch, q, jnp.asarray(poses)) for c in (None, cap))
         np.testing.assert_array_equal(np.asarray(culled["geom_id"]), np.asarray(full["geom_id"]))
