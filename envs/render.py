@@ -75,7 +75,8 @@ class GeomTable:
 
 
 jax.tree_util.register_dataclass(
-    GeomTable, data_fields=["size", "rgba", "texture", "active"], meta_fields=["geom_type", "capacity"]
+    GeomTable, data_fields=["size", "rgba", "texture", "active"],
+    meta_fields=["geom_type", "capacity"],
 )
 
 
@@ -126,8 +127,6 @@ def table_axes(table: GeomTable) -> GeomTable:
         active=ax(table.active, 1),
         capacity=table.capacity,
     )
-
-
 
 
 def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk=1):

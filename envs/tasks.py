@@ -1,8 +1,9 @@
 """Rearrangement tasks per RoomR's generator: the shuffle of a settled goal scene.
 
-Change slot `i` of a scene (its episode index; for `mrmir` 17 x the apartment index mod 50) moves `1 + floor(5 i / 50)` objects when no openable is changed; for
-odd `i` in a scene with openables it changes one openness (by more than 0.2) and moves
-`floor(5 i / 50)` objects, so total changes are uniform on 1..5 over a scene's 50 episodes.
+Change slot `i` of a scene (its episode index; for `mrmir`, 17 x the apartment index mod 50;
+see `change_slot`) moves `1 + floor(5 i / 50)` objects when no openable is changed; for odd
+`i` in a scene with openables it changes one openness (by more than 0.2) and moves
+`floor(5 i / 50)` objects, so total changes are uniform on 1..5 over a scene's 50 slots.
 A moved object goes to another free place on a support surface (for `mrmir` possibly in
 another room). A task is redrawn when physics does not settle, when a changed object cannot
 be seen from any reachable agent pose (in the goal or in the start state), or when its start
