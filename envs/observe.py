@@ -26,6 +26,15 @@ def agent_pose(agent_start) -> np.ndarray:
                     np.float32)
 
 
+def shown_geoms(family: str, geom_rgba, xp=jnp):
+    """(..., G) bool: the geoms a room shows (alpha > 0, not an object's collision geom);
+    `xp` is `jnp` (traced) or `np` (host side)."""
+    _, lay = tp.template_model(family)
+    is_col = np.zeros(np.shape(geom_rgba)[-2], bool)
+    is_col[lay.obj_collision] = True
+    return (geom_rgba[..., 3] > 0) & ~xp.asarray(is_col)
+
+
 def render_capacity(family: str, geom_rgba: np.ndarray, multiple: int = 8
                     ) -> tuple[int, ...]:
     """Static per-type candidate counts covering every room of `geom_rgba` (R, G, 4).
@@ -34,9 +43,8 @@ def render_capacity(family: str, geom_rgba: np.ndarray, multiple: int = 8
     rounded up to `multiple` (so datasets of similar rooms share one compiled program) and
     capped at the template's count. Host-side, from the dataset, before anything is traced.
     """
-    m, lay = tp.template_model(family)
-    shown = np.asarray(geom_rgba)[..., 3].reshape(-1, m.ngeom) > 0
-    shown[:, lay.obj_collision] = False
+    m, _ = tp.template_model(family)
+    shown = shown_geoms(family, np.asarray(geom_rgba), np).reshape(-1, m.ngeom)
     caps = []
     for typ in SUPPORTED_TYPES:
         of_type = np.asarray(m.geom_type) == typ
@@ -51,12 +59,10 @@ def room_table(family: str, fields: dict, capacity: tuple[int, ...] | None = Non
 
     `capacity` (static; see `render_capacity`) limits the geoms tested per type to the ones a
     room shows."""
-    m, lay = tp.template_model(family)
+    m, _ = tp.template_model(family)
     rgba = jnp.asarray(fields["geom_rgba"], jnp.float32)
-    is_col = np.zeros(m.ngeom, bool)
-    is_col[lay.obj_collision] = True
-    active = (rgba[..., 3] > 0) & ~jnp.asarray(is_col)
-    table = geom_table_from_model(m, texture=fields["geom_texture"], active=active,
+    table = geom_table_from_model(m, texture=fields["geom_texture"],
+                                  active=shown_geoms(family, rgba),
                                   size=fields["geom_size"], rgba=rgba)
     return dataclasses.replace(table, capacity=capacity)
 

@@ -24,7 +24,6 @@ def roomr_scene(batch: int, seed: int = 0) -> bench_render.BenchScene:
     """A generated roomr scene; rooms differ in their shuffled state and camera pose."""
     arrays, _ = ds.generate("roomr", "val", episodes=8, seed=seed, workers=1)
     f = ds.episode_fields(arrays, 0)
-    m = tp.template_model("roomr")[0]
     model = __import__("mujoco").MjModel.from_xml_string(tp.template_xml("roomr", f))
     rng = np.random.default_rng(seed)
     rows = rng.integers(0, len(arrays["start_qpos"]), batch)
@@ -33,14 +32,12 @@ def roomr_scene(batch: int, seed: int = 0) -> bench_render.BenchScene:
     poses = np.stack([0.25 * starts[:, 0], 0.25 * starts[:, 1], np.full(batch, 1.5),
                       rng.integers(0, 4, batch) * (np.pi / 2),
                       rng.integers(-2, 2, batch) * (np.pi / 6)], 1).astype(np.float32)
-    active = f["geom_rgba"][:, 3] > 0
-    active[tp.template_model("roomr")[1].obj_collision] = False
-    del m
-    from envs.observe import render_capacity
+    from envs.observe import render_capacity, shown_geoms
 
     return bench_render.BenchScene(model, qpos, poses, geom_size=f["geom_size"][None].repeat(
         batch, 0).astype(np.float32), texture=f["geom_texture"].astype(np.float32),
-        active=active, capacity=render_capacity("roomr", f["geom_rgba"][None]))
+        active=shown_geoms("roomr", f["geom_rgba"], np),
+        capacity=render_capacity("roomr", f["geom_rgba"][None]))
 
 
 def main(argv) -> int:
