@@ -53,13 +53,19 @@ def _dirs(terms, a_k, bshape):
     )
 
 
+def pack(t, visible, num, mask):
+    """Keys of hit distances `t` (inf: miss) of candidates numbered `num` (broadcastable);
+    NO_HIT where the candidate is not visible or missed."""
+    t = jnp.where(visible, t, jnp.inf) + 0.0  # +0.0: no -0.0 (negative as an int)
+    key = (lax.bitcast_convert_type(t, jnp.int32) & ~mask) | num
+    return jnp.where(jnp.isinf(t), NO_HIT, key)
+
+
 def _keys(typ, o, a, s, vis, num, terms, norm2, bshape, mask):
     """Packed keys (K, *pix) of K candidates numbered `num` (K,)."""
     split = lambda x: tuple(x[:, i].reshape(bshape) for i in range(3))
     t = HIT[typ](split(o), _dirs(terms, a, bshape), split(s), norm2)
-    t = jnp.where(vis.reshape(bshape), t, jnp.inf) + 0.0  # +0.0: no -0.0 (negative as int)
-    key = (lax.bitcast_convert_type(t, jnp.int32) & ~mask) | num.reshape(bshape)
-    return jnp.where(jnp.isinf(t), NO_HIT, key)
+    return pack(t, vis.reshape(bshape), num.reshape(bshape), mask)
 
 
 def nearest(geom_xpos, geom_xmat, table, origin, basis, terms, norm2, pix_shape, chunk=1):

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.experimental import pallas as pl
 
-from envs.raycast_core import NO_HIT, candidate_groups, key_mask
+from envs.raycast_core import NO_HIT, candidate_groups, key_mask, pack
 from envs.raytests import HIT
 
 PARAMS = 16  # o (3), A (3 x 3), s (3), visible (1)
@@ -39,10 +39,7 @@ def _kernel(p_ref, out_ref, *, groups, mask, width, height, fpx, block):
             p = [p_ref[j, c] for j in range(PARAMS)]
             o, s = (p[0], p[1], p[2]), (p[12], p[13], p[14])
             d = tuple((xj * p[3 + a] + f * p[9 + a]) + yi * p[6 + a] for a in range(3))
-            t = HIT[typ](o, d, s, norm2)
-            t = jnp.where(p[15] > 0.5, t, jnp.inf) + 0.0
-            kk = (lax.bitcast_convert_type(t, jnp.int32) & ~mask) | c
-            return jnp.minimum(key, jnp.where(jnp.isinf(t), NO_HIT, kk))
+            return jnp.minimum(key, pack(HIT[typ](o, d, s, norm2), p[15] > 0.5, c, mask))
 
         key = lax.fori_loop(0, n, body, key)
     out_ref[...] = key
