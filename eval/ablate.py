@@ -63,10 +63,10 @@ def run(args) -> int:
         def tagged(rows, out, agent=agent, rows_fn=rows_fn):
             return [dict(r, exploration=agent) for r in rows_fn(rows, out)]
 
-        timings[agent] = run_batches(SW.packed_sweep_program(acfg, "match_weights", mesh), pv,
-                                     arrays, n, args.batch, args.seed, enc_params, part_dir,
-                                     tagged, desc=f"ablate {EXPLORATION[agent]}", name=agent,
-                                     place=sharding.placer(mesh))
+        prog = SW.packed_sweep_program(acfg, "match_weights", mesh)
+        timings[agent] = run_batches(prog, pv, arrays, n, args.batch, args.seed, enc_params,
+                                     part_dir, tagged, desc=f"ablate {EXPLORATION[agent]}",
+                                     name=agent, place=sharding.placer(mesh))
     rows, table = [], []
     for agent in EXPLORATION:
         mine = collect_rows(part_dir, name=agent)

@@ -220,9 +220,7 @@ def run(args) -> int:
     cfg, params, arrays, n, enc_cfg, enc_params = prepare(args, "eval")
     part_dir = os.path.join(args.out, "partial")
     mesh = sharding.batch_mesh(args.batch, args.devices)
-    program = program_for(args.agent, cfg)
-    if mesh.devices.size > 1:
-        program = sharding.per_device(program, mesh)  # no collectives between devices
+    program = sharding.on_mesh(program_for(args.agent, cfg), mesh)  # no collectives
     pidx, pcount = multihost.initialize_from_env()
     num_batches = len(batches_of(n, args.batch))
     timing = run_batches(program, params, arrays, n, args.batch, args.seed, enc_params,

@@ -171,3 +171,11 @@ def per_device(program, mesh: Mesh, sweep: bool = False, packed: bool = False) -
     (the episode program's signature, outputs (V, B)). Inputs placed with `placer` /
     `sweep_placer(mesh)` (rooms split), outputs sharded along the rooms axis."""
     return _PerDevice(program, mesh, sweep, packed)
+
+
+def on_mesh(program, mesh: Mesh | None, packed: bool = False):
+    """`program` as a run on `mesh` executes it: `per_device` when the mesh has several
+    devices, else unchanged (one device, or no mesh)."""
+    if mesh is not None and mesh.devices.size > 1:
+        return per_device(program, mesh, packed=packed)
+    return program

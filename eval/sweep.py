@@ -53,9 +53,7 @@ def packed_sweep_program(cfg: EP.EpisodeConfig, param: str, mesh=None):
     for every value (`sharding.per_device`: no collectives)."""
     prog = EP.sweep_program(cfg, param)
     packed = jax.jit(lambda pv, tasks, enc, keys: prog(pv[0], pv[1], tasks, enc, keys))
-    if mesh is not None and mesh.devices.size > 1:
-        return sharding.per_device(packed, mesh, packed=True)
-    return packed
+    return sharding.on_mesh(packed, mesh, packed=True)
 
 
 def sweep_rows(arrays, param, values, rows, out) -> list[dict]:
@@ -126,8 +124,8 @@ def run(args) -> int:
     dtype = jnp.asarray(getattr(params, args.param)).dtype
     pv = (jnp.asarray(values, dtype), params)
     part_dir = os.path.join(args.out, "partial")
-    timing = run_batches(packed_sweep_program(cfg, args.param, mesh), pv, arrays, n, args.batch,
-                         args.seed, enc_params, part_dir,
+    timing = run_batches(packed_sweep_program(cfg, args.param, mesh), pv, arrays, n,
+                         args.batch, args.seed, enc_params, part_dir,
                          functools.partial(sweep_rows, arrays, args.param, values),
                          desc=f"sweep {args.param} x{len(values)}", place=sharding.placer(mesh))
     rows = sorted(collect_rows(part_dir), key=lambda r: (values.index(r[args.param]),
