@@ -14,13 +14,12 @@ import sys
 import textwrap
 
 import pytest
+from cli_helpers import TINY as TINY_STAGES
 
 from eval import multihost
 from eval.errors import UsageError
 
-TINY = ("--episodes", "4", "--batch", "4", "--set", "resolution=16", "--set", "walk_steps=30",
-        "--set", "unshuffle_steps=30", "--set", "rearrange_steps=60", "--set", "settle_steps=20",
-        "--set", "diff_capacity=512")
+TINY = ("--episodes", "4", "--batch", "4", *TINY_STAGES)
 
 
 @pytest.fixture(scope="session")
