@@ -56,6 +56,9 @@ class EnvConfig:
       ray_chunk: candidates per scan step of the step's few visibility and placement rays
         (one per object slot, or one); None (default) tests a whole geom type in one
         broadcast instead of one sequential scan step (on a GPU, one kernel) per geom.
+      render_chunk: the frame's nearest-hit search: candidates per scan step (1, default),
+        or "pallas" for the Pallas kernel with tile culling (``envs.raycast_pallas``; the
+        fastest on an H100, in interpret mode and slow on a CPU); same frames either way.
     """
 
     family: str = "roomr"
@@ -63,6 +66,7 @@ class EnvConfig:
     renderer: str = "fast"
     render_capacity: tuple[int, ...] | None = None
     ray_chunk: int | None = None
+    render_chunk: int | str | None = 1
 
 
 @struct.dataclass
@@ -131,7 +135,7 @@ def _observe(cfg: EnvConfig, state: State, success) -> dict:
     else:
         xpos, xmat = _kinematics(cfg, f, state.qpos)
         table = observe.room_table(cfg.family, f, cfg.render_capacity)
-        frame = observe.render(xpos, xmat, table, pose, cfg.camera)
+        frame = observe.render(xpos, xmat, table, pose, cfg.camera, chunk=cfg.render_chunk)
     return {"rgb": frame["rgb"], "depth": frame["depth"],
             "pose": pose_of(state.xy, state.heading, state.pitch),
             "action_success": jnp.asarray(success, bool), "holding": state.held >= 0,

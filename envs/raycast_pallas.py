@@ -2,12 +2,18 @@
 
 The same packed keys as ``envs.raycast_core.nearest`` (same candidates, same numbering), but
 the loop over candidates runs inside the kernel with each pixel's key in registers, instead
-of one XLA kernel per scan step reading and writing the key array. Grid: blocks of
-``block`` pixels; each program loads the candidates' per-frame parameters (local origin,
-direction coefficients, size, visibility: 16 floats each) one candidate at a time.
+of one XLA kernel per scan step reading and writing the key array. Grid: square tiles of
+``tile x tile`` pixels; each program loads the candidates' per-frame parameters (local
+origin, direction coefficients, size, visibility, bounding sphere: 20 floats each) one
+candidate at a time.
 
-Status: checked against ``nearest`` in Pallas' interpret mode on the CPU (the tests); not
-yet compiled or timed on a GPU. Not used by ``render`` unless asked (``chunk="pallas"``).
+Tile culling (``cull``): a candidate is tested on a tile only if its bounding sphere meets
+the tile's cone of rays (axis through the tile's centre, half-angle to its farthest corner),
+a uniform branch per program, so a tile skips the geoms it cannot see. Conservative: a
+sphere that meets no ray of the tile cannot be hit by one, so the keys are the same.
+
+Status: checked against ``nearest`` in Pallas' interpret mode on the CPU (the tests). Used
+by ``render`` only when asked (``chunk="pallas"`` and the variants in ``SPECS``).
 """
 
 from __future__ import annotations
@@ -16,61 +22,147 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jax.experimental import pallas as pl
 
 from envs.raycast_core import NO_HIT, candidate_groups, key_mask, pack
-from envs.raytests import HIT
+from envs.raytests import BOX, CAPSULE, HIT, PLANE, SPHERE
 
-PARAMS = 16  # o (3), A (3 x 3), s (3), visible (1)
+PARAMS = 20  # o (3), A (3 x 3), s (3), visible (1), centre in camera frame (3), radius (1)
+# the ``chunk`` values that select this kernel: tile side (a power of two) and culling
+SPECS = {"pallas": {"tile": 16, "cull": True}, "pallas-nocull": {"tile": 16, "cull": False},
+         "pallas-t8": {"tile": 8, "cull": True}}
 
 
-def _kernel(p_ref, out_ref, *, groups, mask, width, height, fpx, block):
+def bounding_radius(typ: int, s: jax.Array) -> jax.Array:
+    """Radius (n,) of a sphere about the geom's centre holding geoms of type `typ`, sizes
+    s (n, 3); inf for planes (an infinite plane, or one whose extent we do not bound)."""
+    if typ == SPHERE:
+        return s[:, 0]
+    if typ == CAPSULE:
+        return s[:, 0] + s[:, 1]
+    if typ == BOX:
+        return jnp.linalg.norm(s, axis=-1)
+    assert typ == PLANE
+    return jnp.full(s.shape[:1], jnp.inf, jnp.float32)
+
+
+def _tile_cone(i, tiles_x, tile, width, height, f):
+    """(axis (3 scalars, unit), cos, sin of the half-angle) of program i's tile of rays."""
+    ti, tj = i // tiles_x, i % tiles_x
+    x0 = (tj * tile).astype(jnp.float32) - width / 2
+    y0 = height / 2 - (ti * tile).astype(jnp.float32)
+    x1, y1 = x0 + tile, y0 - tile
+    ax, ay = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    inv = lax.rsqrt(ax * ax + ay * ay + f * f)
+    ax, ay, af = ax * inv, ay * inv, f * inv
+    cos_t = None
+    for x in (x0, x1):
+        for y in (y0, y1):
+            c = (x * ax + y * ay + f * af) * lax.rsqrt(x * x + y * y + f * f)
+            cos_t = c if cos_t is None else jnp.minimum(cos_t, c)
+    cos_t = jnp.clip(cos_t, -1.0, 1.0)
+    return (ax, ay, af), cos_t, jnp.sqrt(1.0 - cos_t * cos_t)
+
+
+def _sees(v, r, axis, cos_t, sin_t):
+    """Whether a sphere (centre v in the camera frame, radius r) meets the cone: the angle
+    from the axis to v is at most the half-angle plus the sphere's angular radius."""
+    r = r * (1.0 + 1e-4) + 1e-5  # float slack: never cull a sphere that touches the cone
+    d2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    inside = r * r >= d2
+    inv = lax.rsqrt(jnp.maximum(d2, 1e-30))
+    cos_a = (v[0] * axis[0] + v[1] * axis[1] + v[2] * axis[2]) * inv
+    sin_p = jnp.minimum(r * inv, 1.0)
+    cos_p = jnp.sqrt(1.0 - sin_p * sin_p)
+    return inside | (cos_a >= cos_t * cos_p - sin_t * sin_p)
+
+
+def _kernel(p_ref, out_ref, *, groups, mask, width, height, fpx, tile, cull):
     i = pl.program_id(0)
-    pix = i * block + jnp.arange(block, dtype=jnp.int32)
-    xj = (pix % width).astype(jnp.float32) + (0.5 - width / 2)
-    yi = -((pix // width).astype(jnp.float32) + (0.5 - height / 2))
+    tiles_x = -(-width // tile)
+    p = jnp.arange(tile * tile, dtype=jnp.int32)
+    row, col = (i // tiles_x) * tile + p // tile, (i % tiles_x) * tile + p % tile
+    xj = col.astype(jnp.float32) + (0.5 - width / 2)
+    yi = -(row.astype(jnp.float32) + (0.5 - height / 2))
     f = jnp.float32(fpx)
     norm2 = xj * xj + yi * yi + f * f
-    key = jnp.full((block,), NO_HIT, jnp.int32)
+    cone = _tile_cone(i, tiles_x, tile, width, height, f)
+    key = jnp.full((tile * tile,), NO_HIT, jnp.int32)
     for typ, first, n in groups:
-        def body(k, key, typ=typ, first=first):
+        def test(c, key, typ=typ):
+            q = [p_ref[j, c] for j in range(16)]
+            o, s = (q[0], q[1], q[2]), (q[12], q[13], q[14])
+            d = tuple((xj * q[3 + a] + f * q[9 + a]) + yi * q[6 + a] for a in range(3))
+            return jnp.minimum(key, pack(HIT[typ](o, d, s, norm2), q[15] > 0.5, c, mask))
+
+        def body(k, key, test=test, first=first):
             c = first + k
-            p = [p_ref[j, c] for j in range(PARAMS)]
-            o, s = (p[0], p[1], p[2]), (p[12], p[13], p[14])
-            d = tuple((xj * p[3 + a] + f * p[9 + a]) + yi * p[6 + a] for a in range(3))
-            return jnp.minimum(key, pack(HIT[typ](o, d, s, norm2), p[15] > 0.5, c, mask))
+            if not cull:
+                return test(c, key)
+            v = (p_ref[16, c], p_ref[17, c], p_ref[18, c])
+            seen = _sees(v, p_ref[19, c], *cone) & (p_ref[15, c] > 0.5)
+            return lax.cond(seen, test, lambda c, key: key, c, key)
 
         key = lax.fori_loop(0, n, body, key)
     out_ref[...] = key
 
 
 def grid_keys(geom_xpos, geom_xmat, table, origin, basis, height, width, fpx,
-              block: int = 256, interpret: bool | None = None):
+              tile: int = 16, cull: bool = True, interpret: bool | None = None):
     """Packed keys (H, W) and (ids (N,), mask) of one room's pinhole grid (one kernel)."""
+    if tile <= 0 or tile & (tile - 1):
+        raise ValueError(f"tile must be a power of two, got {tile}")
     groups, total = candidate_groups(geom_xpos, geom_xmat, table, origin, basis)
     if total == 0:
         return jnp.full((height, width), NO_HIT, jnp.int32), jnp.zeros(1, jnp.int32), 0
     mask = key_mask(total)
-    # (16, N): o, A (rows b, columns axis), s, visible
+    pos = jnp.asarray(geom_xpos, jnp.float32)
+    rel = lambda g: (pos[g["ids"]] - jnp.asarray(origin, jnp.float32)) @ jnp.asarray(
+        basis, jnp.float32).T  # centres in the camera frame (right, up, forward)
+    # (20, N): o, A (rows b, columns axis), s, visible, centre, radius; then padded to a
+    # power of two (Triton block shapes)
     params = jnp.concatenate([
         jnp.concatenate([g["o"], g["a"].reshape(-1, 9), g["s"],
-                         g["vis"].astype(jnp.float32)[:, None]], axis=1) for g in groups], 0).T
+                         g["vis"].astype(jnp.float32)[:, None], rel(g),
+                         bounding_radius(g["type"], g["s"])[:, None]], axis=1)
+        for g in groups], 0).T
+    params = jnp.pad(params, ((0, 32 - PARAMS), (0, int(pl.next_power_of_2(total)) - total)))
     static_groups = tuple((g["type"], g["first"], g["n"]) for g in groups)
-    p = height * width
-    blk = min(block, int(pl.next_power_of_2(p)))
-    n_blocks = -(-p // blk)
+    tiles_y, tiles_x = -(-height // tile), -(-width // tile)
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     kern = functools.partial(_kernel, groups=static_groups, mask=mask, width=width,
-                             height=height, fpx=float(fpx), block=blk)
+                             height=height, fpx=float(fpx), tile=tile, cull=cull)
     keys = pl.pallas_call(
         kern,
-        out_shape=jax.ShapeDtypeStruct((n_blocks * blk,), jnp.int32),
-        grid=(n_blocks,),
+        out_shape=jax.ShapeDtypeStruct((tiles_y * tiles_x * tile * tile,), jnp.int32),
+        grid=(tiles_y * tiles_x,),
         in_specs=[pl.BlockSpec(params.shape, lambda i: (0, 0))],
-        out_specs=pl.BlockSpec((blk,), lambda i: (i,)),
+        out_specs=pl.BlockSpec((tile * tile,), lambda i: (i,)),
         interpret=interpret,
     )(params)
+    keys = keys.reshape(tiles_y, tiles_x, tile, tile).transpose(0, 2, 1, 3)
     ids = jnp.concatenate([g["ids"] for g in groups])
-    return keys[:p].reshape(height, width), ids, mask
+    return keys.reshape(tiles_y * tile, tiles_x * tile)[:height, :width], ids, mask
+
+
+def tile_visits(geom_xpos, geom_xmat, table, origin, basis, height, width, fpx,
+                tile: int = 16) -> np.ndarray:
+    """(tiles, N) bool: which candidates the culled kernel tests on which tile (NumPy, for
+    tests and the benchmark's culling rate)."""
+    groups, _ = candidate_groups(geom_xpos, geom_xmat, table, origin, basis)
+    pos = np.asarray(geom_xpos, np.float32)
+    b = np.asarray(basis, np.float32)
+    v = np.concatenate([(pos[np.asarray(g["ids"])] - np.asarray(origin)) @ b.T for g in groups])
+    r = np.concatenate([np.asarray(bounding_radius(g["type"], g["s"])) for g in groups])
+    vis = np.concatenate([np.asarray(g["vis"]) for g in groups])
+    tiles_x = -(-width // tile)
+    n_tiles = -(-height // tile) * tiles_x
+    out = np.zeros((n_tiles, v.shape[0]), bool)
+    for i in range(n_tiles):
+        cone = _tile_cone(jnp.int32(i), tiles_x, tile, width, height, jnp.float32(fpx))
+        out[i] = np.asarray(_sees(tuple(jnp.asarray(v[:, a]) for a in range(3)), jnp.asarray(r),
+                                  *cone)) & vis
+    return out

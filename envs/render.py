@@ -167,12 +167,15 @@ def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
     dworld = tuple(xj * right[a] + yi * up[a] + fpx * fwd[a] for a in range(3))
     norm2 = xj * xj + yi * yi + fpx * fpx
     basis = jnp.stack([right, up, fwd])
-    if chunk == "pallas":  # experimental: one Pallas kernel (envs.raycast_pallas)
+    if isinstance(chunk, str):  # experimental: one Pallas kernel (envs.raycast_pallas)
         from envs.raycast_core import decode
-        from envs.raycast_pallas import grid_keys
+        from envs.raycast_pallas import SPECS, grid_keys
 
+        if chunk not in SPECS:
+            raise ValueError(f"chunk must be a positive integer, None or one of "
+                             f"{', '.join(SPECS)}, got {chunk!r}")
         key, ids, mask = grid_keys(geom_xpos, geom_xmat, table, pose[:3], basis, h, w,
-                                   cfg.focal_px)
+                                   cfg.focal_px, **SPECS[chunk])
         t, gid = decode(key, ids, mask)
     else:
         t, gid = nearest(geom_xpos, geom_xmat, table, pose[:3], basis, (xj, yi, fpx), norm2,

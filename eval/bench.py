@@ -51,7 +51,9 @@ def main(argv) -> int:
     r.add_argument("--chunks", default="1",
                    help="comma-separated fast-path chunk sizes (candidate geoms per scan step; "
                         "none = a whole type at once; pallas = the experimental one-kernel "
-                        "search), each timed with and without the scene's render capacity")
+                        "search with tile culling, pallas-nocull without, pallas-t8 on 8x8 "
+                        "tiles), each timed with and without the scene's render capacity "
+                        "(the Pallas variants with it only)")
     r.add_argument("--skip-ref", action="store_true")
     r.add_argument("--phases", action="store_true",
                    help="instead: time the nearest-hit search and the whole render apart "
@@ -81,7 +83,8 @@ def main(argv) -> int:
             chunks = tuple(bench_render._chunk(c.strip()) for c in a.chunks.split(","))
         except ValueError:
             from eval.errors import UsageError
-            raise UsageError(f"--chunks takes positive integers, none or pallas, got "
+            raise UsageError(f"--chunks takes positive integers, none, pallas, pallas-nocull or "
+                             f"pallas-t8, got "
                              f"'{a.chunks}'.") from None
         if a.phases:
             rec = bench_render.phases(a.batch, a.resolution, chunks[0], a.reps,
@@ -119,7 +122,9 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool) -> dict:
     rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
            "resolution": resolution, "reps": reps, "jax": jax.__version__,
            "render_capacity": list(cap)}
-    variants = {"fast": {}, "fast_scan_rays": {"ray_chunk": 1}}  # ray_chunk: see EnvConfig
+    # ray_chunk, render_chunk: see EnvConfig
+    variants = {"fast": {}, "fast_scan_rays": {"ray_chunk": 1},
+                "fast_pallas": {"render_chunk": "pallas"}}
     if not skip_ref:
         variants["ref"] = {}
     for name, extra in variants.items():

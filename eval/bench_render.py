@@ -24,7 +24,8 @@ import numpy as np
 from envs.quiet_mjx import mjx
 
 from envs.camera import CameraConfig
-from envs.render import geom_table_from_model, render_batch
+from envs.raycast_pallas import SPECS, tile_visits
+from envs.render import geom_table_from_model, render_batch, table_axes
 from envs.render_ref import render_ref_batch
 
 
@@ -156,13 +157,24 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
            "jax": jax.__version__, "fast": {}}
     rec["capacity"] = None if scene.capacity is None else list(scene.capacity)
     for chunk in chunks:
-        for cap in (None,) + (() if scene.capacity is None else (scene.capacity,)):
+        caps = (None,) + (() if scene.capacity is None else (scene.capacity,))
+        for cap in caps[-1:] if isinstance(chunk, str) else caps:  # Pallas: capacity only
             tb = dataclasses.replace(table, capacity=cap)
             fast = jax.jit(lambda xp, xm, t, p, c=chunk: render_batch(xp, xm, t, p, cfg, chunk=c))
-            first, med = _time(fast, (data.geom_xpos, data.geom_xmat, tb, poses), reps)
-            rec["fast"][str(chunk) + ("+cap" if cap else "")] = {
-                "fps": batch / med, "median_s": med, "first_s": first}
-    best = max(rec["fast"], key=lambda k: rec["fast"][k]["fps"])
+            name = str(chunk) + ("+cap" if cap else "")
+            try:
+                first, med = _time(fast, (data.geom_xpos, data.geom_xmat, tb, poses), reps)
+            except Exception as e:  # noqa: BLE001 -- the experimental kernel may not lower
+                if not isinstance(chunk, str):
+                    raise
+                rec["fast"][name] = {"error": f"{type(e).__name__}: {str(e)[:2000]}"}
+                continue
+            rec["fast"][name] = {"fps": batch / med, "median_s": med, "first_s": first}
+        if isinstance(chunk, str) and SPECS[chunk]["cull"]:
+            rec.setdefault("tile_tests_fraction", {})[chunk] = tile_tests_fraction(
+                data, table, poses, cfg, SPECS[chunk]["tile"], scene.capacity)
+    best = max((k for k in rec["fast"] if "fps" in rec["fast"][k]),
+               key=lambda k: rec["fast"][k]["fps"])
     rec["fast_best_chunk"], rec["fast_fps"] = best, rec["fast"][best]["fps"]
     if not skip_ref:
         active = None if scene.active is None else jnp.broadcast_to(
@@ -175,6 +187,26 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
     stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
     rec["peak_bytes"] = None if not stats else stats.get("peak_bytes_in_use")
     return rec
+
+
+def tile_tests_fraction(data, table, poses, cfg, tile, capacity, rooms: int = 8) -> float:
+    """Mean fraction of (tile, candidate) pairs the culled Pallas kernel tests, over the
+    first `rooms` rooms of the batch (with the render capacity)."""
+    from envs.camera import camera_rotation
+
+    tb = dataclasses.replace(table, capacity=capacity)
+    fractions = []
+    for b in range(min(rooms, poses.shape[0])):
+        axes = table_axes(tb)
+        room = dataclasses.replace(tb, **{k: getattr(tb, k)[b] for k in ("size", "rgba",
+                                                                      "texture", "active")
+                                         if getattr(axes, k) == 0})
+        rot = camera_rotation(poses[b])
+        basis = jnp.stack([rot[:, 0], rot[:, 1], -rot[:, 2]])
+        seen = tile_visits(data.geom_xpos[b], data.geom_xmat[b], room, poses[b, :3], basis,
+                           cfg.height, cfg.width, cfg.focal_px, tile)
+        fractions.append(seen.mean())
+    return float(np.mean(fractions))
 
 
 def phases(batch: int, resolution: int, chunk, reps: int = 5, scene_fn=default_scene,
@@ -220,8 +252,10 @@ def phases(batch: int, resolution: int, chunk, reps: int = 5, scene_fn=default_s
 
 
 def _chunk(s: str):
-    if s.lower() == "pallas":
-        return "pallas"
+    from envs.raycast_pallas import SPECS
+
+    if s.lower() in SPECS:
+        return s.lower()
     v = None if s.lower() == "none" else int(s)
     if v is not None and v <= 0:
         raise ValueError(s)

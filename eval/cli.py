@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 
@@ -132,8 +133,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def enable_compile_cache() -> None:
+    """JAX's persistent compilation cache under ``$CAVR_CACHE/jax``: a program compiled once
+    on this machine (same shapes, config and JAX version) loads in seconds the next time.
+    ``CAVR_JIT_CACHE=0`` turns it off; JAX's own ``JAX_COMPILATION_CACHE_DIR`` and
+    ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``, where set, are left alone."""
+    if os.environ.get("CAVR_JIT_CACHE", "1") == "0":
+        return
+    import jax
+
+    from eval.datasets import cache_dir
+
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", os.path.join(cache_dir(), "jax"))
+    if not os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    enable_compile_cache()
     if argv[:1] == ["train-encoder"]:
         from train import train_encoder
         return train_encoder.main(argv[1:])

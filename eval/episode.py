@@ -34,6 +34,7 @@ from envs.objects import FAMILIES as SHAPE_FAMILIES
 
 AGENTS = ("cavr", "coverage", "category", "oracle")
 MAP_CELLS = {"roomr": 256, "mrmir": 512}  # 5 cm cells per side: 12.8 m and 25.6 m
+RENDER_KERNELS = {"scan": 1, "pallas": "pallas"}  # --set render_kernel -> EnvConfig.render_chunk
 CATEGORY_RADIUS = 0.5  # an entity takes the label of the nearest object within this (metres)
 
 
@@ -55,19 +56,22 @@ class EpisodeConfig:
     use_encoder: bool = True
     family: str = "roomr"
     render_capacity: tuple[int, ...] | None = None  # from the dataset (`for_dataset`)
+    render_kernel: str = "scan"  # the frame search: "scan" or "pallas" (EnvConfig.render_chunk)
 
     def __post_init__(self):
         from cavr_jax.matching import METHODS
 
         for name, value, allowed in (("agent", self.agent, AGENTS),
                                      ("family", self.family, tuple(MAP_CELLS)),
-                                     ("match_method", self.match_method, METHODS)):
+                                     ("match_method", self.match_method, METHODS),
+                                     ("render_kernel", self.render_kernel, RENDER_KERNELS)):
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got '{value}'")
 
     def env(self) -> E.EnvConfig:
         return E.EnvConfig(self.family, CameraConfig(resolution=self.resolution),
-                           render_capacity=self.render_capacity)
+                           render_capacity=self.render_capacity,
+                           render_chunk=RENDER_KERNELS[self.render_kernel])
 
     def for_dataset(self, arrays: dict) -> EpisodeConfig:
         """This config with the renderer's per-type candidate counts of the dataset's rooms

@@ -26,6 +26,7 @@ def test_bench_render_and_step_write_json(tmp_path):
     rec = _bench(tmp_path, "step", "--batch", "2", "--resolution", "8", "--reps", "1")
     assert rec["fast"]["room_steps_per_s"] > 0 and rec["ref"]["room_steps_per_s"] > 0
     assert rec["fast_scan_rays"]["room_steps_per_s"] > 0
+    assert rec["fast_pallas"]["room_steps_per_s"] > 0
 
 
 def test_bench_bad_input(tmp_path):
@@ -34,5 +35,5 @@ def test_bench_bad_input(tmp_path):
     assert r.returncode == 2 and "must be positive" in r.stderr and "Traceback" not in r.stderr
     r = subprocess.run([sys.executable, "-m", "eval.cli", "bench", "render", "--chunks", "0,x"],
                        capture_output=True, text=True)
-    assert r.returncode == 2 and "--chunks takes positive integers, none or pallas" in r.stderr
+    assert r.returncode == 2 and "--chunks takes positive integers, none, pallas" in r.stderr
     assert "Traceback" not in r.stderr

@@ -194,3 +194,30 @@ def test_put_down_rests_on_the_surface_and_settles(roomr_small, fns):
     final, _ = truth.object_poses(lay, settled.qpos)
     np.testing.assert_allclose(np.asarray(final[i]), np.asarray(now[i]), atol=5e-3)
     assert not bool(settled.placed.any())
+
+
+def test_pallas_frame_search_gives_the_same_observations(roomr_small):
+    """EnvConfig.render_chunk='pallas' (the culled kernel; interpret mode here) observes what
+    the default scan observes, step for step."""
+    import dataclasses
+
+    from envs.observe import render_capacity
+
+    arrays, _ = roomr_small
+    cap = render_capacity("roomr", arrays["geom_rgba"])
+    tasks = E.tasks_from_dataset(arrays, [1, 56])
+    acts = [jnp.array([A.ROTATE_LEFT, A.MOVE_AHEAD]), jnp.array([A.LOOK_DOWN, A.ROTATE_RIGHT])]
+    obs = []
+    for chunk in (1, "pallas"):
+        reset, step = E.batched(dataclasses.replace(CFG, render_capacity=cap,
+                                                    render_chunk=chunk))
+        s = reset(tasks, jnp.ones(2, jnp.int32))
+        seen = [s.obs]
+        for a in acts:
+            s = step(s, a, jnp.zeros((2, 3)))
+            seen.append(s.obs)
+        obs.append(seen)
+    for scan, kernel in zip(*obs):
+        for key in ("rgb", "depth", "_geom_id", "pose"):
+            np.testing.assert_array_equal(np.asarray(kernel[key]), np.asarray(scan[key]))
+    assert len({np.asarray(o["_geom_id"]).tobytes() for o in obs[0]}) == 3  # the view changed

@@ -71,3 +71,20 @@ def test_foreign_encoder_checkpoint_is_one_sentence(tmp_path):
               str(tmp_path / "run"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert str(bad) in r.stderr
+
+
+def test_compiled_programs_are_cached_on_disk(tmp_path):
+    """The second run of a config loads the episode program from $CAVR_CACHE/jax and gives
+    the same rows; CAVR_JIT_CACHE=0 writes no cache."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(CAVR_CACHE=str(tmp_path / "cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    args = ("--agent", "null", "--episodes", "4", "--batch", "4")
+    assert _eval(*args, "--out", str(tmp_path / "a"), env=env).returncode == 0
+    entries = os.listdir(tmp_path / "cache" / "jax")
+    assert entries  # the episode program (and smaller ones) were written
+    assert _eval(*args, "--out", str(tmp_path / "b"), env=env).returncode == 0
+    assert (tmp_path / "a" / "episodes.csv").read_text() == (
+        tmp_path / "b" / "episodes.csv").read_text()
+    off = dict(env, CAVR_CACHE=str(tmp_path / "off"), CAVR_JIT_CACHE="0")
+    assert _eval(*args, "--out", str(tmp_path / "c"), env=off).returncode == 0
+    assert not (tmp_path / "off" / "jax").exists()

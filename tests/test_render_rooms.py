@@ -181,3 +181,42 @@ def test_render_capacity_skips_parked_geoms_and_changes_nothing(roomr_small):
         # colour: rounding to uint8 (and a texture stripe edge) may flip a few values
         diff = np.abs(np.asarray(culled["rgb"], int) - np.asarray(full["rgb"], int))
         assert (diff == 0).mean() > 0.99 and (diff <= 1).mean() > 0.995
+
+
+def test_tile_culling_keeps_every_winner(roomr_small):
+    """The culled Pallas kernel skips most (tile, geom) pairs of a generated room, never the
+    geom a pixel sees (the scan's winner), and gives the scan's frame."""
+    from envs import mjx_model
+    from envs.camera import camera_rotation
+    from envs.raycast_core import candidate_groups
+    from envs.raycast_pallas import tile_visits
+    from envs.render import render
+
+    arrays, _ = roomr_small
+    cap = observe.render_capacity("roomr", arrays["geom_rgba"])
+    mx = mjx_model.template("roomr")
+    cfg = CameraConfig(resolution=32)
+    tile = 8
+    fractions = []
+    for ep, turn in ((3, 0.0), (57, 2.0)):
+        f = ds.episode_fields(arrays, ep)
+        dev = observe.device_fields(f)
+        xpos, xmat, _ = mjx_model.kinematics(mx, dev, jnp.asarray(f["start_qpos"], jnp.float32))
+        table = observe.room_table("roomr", dev, cap)
+        pose = np.asarray(observe.agent_pose(f["agent_start"]), np.float32)
+        pose[3] += turn
+        pose = jnp.asarray(pose)
+        scan, kernel = (render(xpos, xmat, table, pose, cfg, chunk=c) for c in (1, "pallas-t8"))
+        np.testing.assert_array_equal(np.asarray(kernel["geom_id"]), np.asarray(scan["geom_id"]))
+        np.testing.assert_array_equal(np.asarray(kernel["depth"]), np.asarray(scan["depth"]))
+        rot = camera_rotation(pose)
+        basis = jnp.stack([rot[:, 0], rot[:, 1], -rot[:, 2]])
+        seen = tile_visits(xpos, xmat, table, pose[:3], basis, 32, 32, cfg.focal_px, tile)
+        groups, _ = candidate_groups(xpos, xmat, table, pose[:3], basis)
+        ids = np.concatenate([np.asarray(g["ids"]) for g in groups])
+        gid = np.asarray(scan["geom_id"])
+        rows, cols = np.nonzero(gid >= 0)
+        cand = np.array([np.nonzero(ids == g)[0][0] for g in gid[rows, cols]])
+        assert seen[(rows // tile) * (32 // tile) + cols // tile, cand].all()
+        fractions.append(seen.mean())
+    assert max(fractions) < 0.5  # most pairs are culled
