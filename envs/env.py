@@ -58,7 +58,8 @@ class EnvConfig:
         broadcast instead of one sequential scan step (on a GPU, one kernel) per geom.
       render_chunk: the frame's nearest-hit search: candidates per scan step (1, default),
         or "pallas" for the Pallas kernel with tile culling (``envs.raycast_pallas``; the
-        fastest on an H100, in interpret mode and slow on a CPU); same frames either way.
+        fastest on an H100, in interpret mode and slow on a CPU), or "pallas-shade" for
+        search and shading in one kernel (``envs.render_pallas``); same frames either way.
     """
 
     family: str = "roomr"

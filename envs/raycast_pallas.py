@@ -31,8 +31,10 @@ from envs.raytests import BOX, CAPSULE, HIT, PLANE, SPHERE
 
 PARAMS = 20  # o (3), A (3 x 3), s (3), visible (1), centre in camera frame (3), radius (1)
 # the ``chunk`` values that select this kernel: tile side (a power of two) and culling
+# (and "shade": the whole frame in one kernel, envs.render_pallas)
 SPECS = {"pallas": {"tile": 16, "cull": True}, "pallas-nocull": {"tile": 16, "cull": False},
-         "pallas-t8": {"tile": 8, "cull": True}}
+         "pallas-t8": {"tile": 8, "cull": True},
+         "pallas-shade": {"tile": 16, "cull": True, "shade": True}}
 
 
 def bounding_radius(typ: int, s: jax.Array) -> jax.Array:
@@ -79,7 +81,9 @@ def _sees(v, r, axis, cos_t, sin_t):
     return inside | (cos_a >= cos_t * cos_p - sin_t * sin_p)
 
 
-def _kernel(p_ref, out_ref, *, groups, mask, width, height, fpx, tile, cull):
+def tile_rays(width, height, fpx, tile):
+    """In a kernel: (xj, yi, f, norm2, cone) of this program's tile: the pixel terms of its
+    tile * tile rays (tile-major order) and the tile's cone (``_tile_cone``)."""
     i = pl.program_id(0)
     tiles_x = -(-width // tile)
     p = jnp.arange(tile * tile, dtype=jnp.int32)
@@ -88,8 +92,17 @@ def _kernel(p_ref, out_ref, *, groups, mask, width, height, fpx, tile, cull):
     yi = -(row.astype(jnp.float32) + (0.5 - height / 2))
     f = jnp.float32(fpx)
     norm2 = xj * xj + yi * yi + f * f
-    cone = _tile_cone(i, tiles_x, tile, width, height, f)
-    key = jnp.full((tile * tile,), NO_HIT, jnp.int32)
+    return xj, yi, f, norm2, _tile_cone(i, tiles_x, tile, width, height, f)
+
+
+def _kernel(p_ref, out_ref, *, groups, mask, width, height, fpx, tile, cull):
+    xj, yi, f, norm2, cone = tile_rays(width, height, fpx, tile)
+    out_ref[...] = search(p_ref, xj, yi, f, norm2, cone, groups, mask, cull)
+
+
+def search(p_ref, xj, yi, f, norm2, cone, groups, mask, cull):
+    """In a kernel: the packed keys of the tile's rays over all candidates of `p_ref`."""
+    key = jnp.full(xj.shape, NO_HIT, jnp.int32)
     for typ, first, n in groups:
         def test(c, key, typ=typ):
             q = [p_ref[j, c] for j in range(16)]
@@ -106,7 +119,26 @@ def _kernel(p_ref, out_ref, *, groups, mask, width, height, fpx, tile, cull):
             return lax.cond(seen, test, lambda c, key: key, c, key)
 
         key = lax.fori_loop(0, n, body, key)
-    out_ref[...] = key
+    return key
+
+
+def candidate_params(groups, geom_xpos, origin, basis, extra=None):
+    """(R, N') float32 kernel input: per candidate (columns, in candidate order) o, A (rows b,
+    columns axis), s, visible, centre in the camera frame, bounding radius (``PARAMS`` rows),
+    then the rows of ``extra(group)`` ((n, k) per group) if given; both axes padded to a
+    power of two (Triton block shapes)."""
+    pos = jnp.asarray(geom_xpos, jnp.float32)
+    rel = lambda g: (pos[g["ids"]] - jnp.asarray(origin, jnp.float32)) @ jnp.asarray(
+        basis, jnp.float32).T  # centres in the camera frame (right, up, forward)
+    params = jnp.concatenate([
+        jnp.concatenate([g["o"], g["a"].reshape(-1, 9), g["s"],
+                         g["vis"].astype(jnp.float32)[:, None], rel(g),
+                         bounding_radius(g["type"], g["s"])[:, None]]
+                        + ([] if extra is None else [extra(g)]), axis=1)
+        for g in groups], 0).T
+    rows, total = params.shape
+    return jnp.pad(params, ((0, int(pl.next_power_of_2(rows)) - rows),
+                            (0, int(pl.next_power_of_2(total)) - total)))
 
 
 def grid_keys(geom_xpos, geom_xmat, table, origin, basis, height, width, fpx,
@@ -118,17 +150,7 @@ def grid_keys(geom_xpos, geom_xmat, table, origin, basis, height, width, fpx,
     if total == 0:
         return jnp.full((height, width), NO_HIT, jnp.int32), jnp.zeros(1, jnp.int32), 0
     mask = key_mask(total)
-    pos = jnp.asarray(geom_xpos, jnp.float32)
-    rel = lambda g: (pos[g["ids"]] - jnp.asarray(origin, jnp.float32)) @ jnp.asarray(
-        basis, jnp.float32).T  # centres in the camera frame (right, up, forward)
-    # (20, N): o, A (rows b, columns axis), s, visible, centre, radius; then padded to a
-    # power of two (Triton block shapes)
-    params = jnp.concatenate([
-        jnp.concatenate([g["o"], g["a"].reshape(-1, 9), g["s"],
-                         g["vis"].astype(jnp.float32)[:, None], rel(g),
-                         bounding_radius(g["type"], g["s"])[:, None]], axis=1)
-        for g in groups], 0).T
-    params = jnp.pad(params, ((0, 32 - PARAMS), (0, int(pl.next_power_of_2(total)) - total)))
+    params = candidate_params(groups, geom_xpos, origin, basis)
     static_groups = tuple((g["type"], g["first"], g["n"]) for g in groups)
     tiles_y, tiles_x = -(-height // tile), -(-width // tile)
     if interpret is None:

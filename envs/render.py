@@ -175,7 +175,7 @@ def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
             raise ValueError(f"chunk must be a positive integer, None or one of "
                              f"{', '.join(SPECS)}, got {chunk!r}")
         key, ids, mask = grid_keys(geom_xpos, geom_xmat, table, pose[:3], basis, h, w,
-                                   cfg.focal_px, **SPECS[chunk])
+                                   cfg.focal_px, SPECS[chunk]["tile"], SPECS[chunk]["cull"])
         t, gid = decode(key, ids, mask)
     else:
         t, gid = nearest(geom_xpos, geom_xmat, table, pose[:3], basis, (xj, yi, fpx), norm2,
@@ -223,9 +223,10 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
       table: GeomTable of this room (no room axis).
       pose: (5,) camera pose ``(x, y, z, yaw, pitch)``.
       cfg: static camera configuration.
-      chunk: static candidates per scan step (None: a whole geom type at once; "pallas":
-        the experimental one-kernel search of ``envs.raycast_pallas``, interpret mode off the
-        GPU). On an H100 4 rendered fastest of 1 and 4, on the CPU 1
+      chunk: static candidates per scan step (None: a whole geom type at once), or a key of
+        ``envs.raycast_pallas.SPECS``: "pallas" etc., the Pallas search kernel, and
+        "pallas-shade", search and shading in one kernel (``envs.render_pallas``); interpret
+        mode off the GPU. On an H100 4 rendered fastest of 1 and 4, on the CPU 1
         (``cavr bench render --chunks 1,4``).
 
     Returns:
@@ -233,6 +234,14 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
       rgb (H, W, 3) uint8, geom_id (H, W) int32 (-1 on a miss) and normal (H, W, 3)
       float32 world normals facing the camera (zero on a miss).
     """
+    if isinstance(chunk, str):
+        from envs.raycast_pallas import SPECS
+
+        if SPECS.get(chunk, {}).get("shade"):  # the whole frame in one Pallas kernel
+            from envs.render_pallas import grid_render
+
+            return grid_render(geom_xpos, geom_xmat, table, pose, cfg, SPECS[chunk]["tile"],
+                               SPECS[chunk]["cull"])
     h, w = cfg.height, cfg.width
     pose = jnp.asarray(pose, jnp.float32)
     origin = pose[:3]

@@ -52,7 +52,7 @@ def main(argv) -> int:
                    help="comma-separated fast-path chunk sizes (candidate geoms per scan step; "
                         "none = a whole type at once; pallas = the experimental one-kernel "
                         "search with tile culling, pallas-nocull without, pallas-t8 on 8x8 "
-                        "tiles), each timed with and without the scene's render capacity "
+                        "tiles, pallas-shade search and shading in one kernel), each timed with and without the scene's render capacity "
                         "(the Pallas variants with it only)")
     r.add_argument("--skip-ref", action="store_true")
     r.add_argument("--phases", action="store_true",
@@ -83,8 +83,8 @@ def main(argv) -> int:
             chunks = tuple(bench_render._chunk(c.strip()) for c in a.chunks.split(","))
         except ValueError:
             from eval.errors import UsageError
-            raise UsageError(f"--chunks takes positive integers, none, pallas, pallas-nocull or "
-                             f"pallas-t8, got "
+            raise UsageError(f"--chunks takes positive integers, none, pallas, pallas-nocull, "
+                             f"pallas-t8 or pallas-shade, got "
                              f"'{a.chunks}'.") from None
         if a.phases:
             rec = bench_render.phases(a.batch, a.resolution, chunks[0], a.reps,
@@ -124,7 +124,8 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool) -> dict:
            "render_capacity": list(cap)}
     # ray_chunk, render_chunk: see EnvConfig
     variants = {"fast": {}, "fast_scan_rays": {"ray_chunk": 1},
-                "fast_pallas": {"render_chunk": "pallas"}}
+                "fast_pallas": {"render_chunk": "pallas"},
+                "fast_pallas_shade": {"render_chunk": "pallas-shade"}}
     if not skip_ref:
         variants["ref"] = {}
     for name, extra in variants.items():

@@ -34,7 +34,8 @@ from envs.objects import FAMILIES as SHAPE_FAMILIES
 
 AGENTS = ("cavr", "coverage", "category", "oracle")
 MAP_CELLS = {"roomr": 256, "mrmir": 512}  # 5 cm cells per side: 12.8 m and 25.6 m
-RENDER_KERNELS = {"scan": 1, "pallas": "pallas"}  # --set render_kernel -> EnvConfig.render_chunk
+# --set render_kernel -> EnvConfig.render_chunk
+RENDER_KERNELS = {"scan": 1, "pallas": "pallas", "pallas-shade": "pallas-shade"}
 CATEGORY_RADIUS = 0.5  # an entity takes the label of the nearest object within this (metres)
 
 
@@ -56,7 +57,7 @@ class EpisodeConfig:
     use_encoder: bool = True
     family: str = "roomr"
     render_capacity: tuple[int, ...] | None = None  # from the dataset (`for_dataset`)
-    render_kernel: str = "scan"  # the frame search: "scan" or "pallas" (EnvConfig.render_chunk)
+    render_kernel: str = "scan"  # frame search: scan, pallas, pallas-shade (RENDER_KERNELS)
 
     def __post_init__(self):
         from cavr_jax.matching import METHODS

@@ -25,3 +25,14 @@ def roomr_small():
 @pytest.fixture(scope="session")
 def rng():
     return np.random.default_rng(1234)
+
+
+# The longest files first: pytest-xdist (--dist loadfile) hands out whole files in collection
+# order, and a long file collected last leaves the other worker idle at the end.
+SLOW_FILES = ("test_walkthrough.py", "test_sharding.py", "test_sweep.py", "test_ablate.py",
+              "test_eval.py", "test_episode.py", "test_bench_episode.py", "test_visualize.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))  # stable

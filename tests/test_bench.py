@@ -27,6 +27,7 @@ def test_bench_render_and_step_write_json(tmp_path):
     assert rec["fast"]["room_steps_per_s"] > 0 and rec["ref"]["room_steps_per_s"] > 0
     assert rec["fast_scan_rays"]["room_steps_per_s"] > 0
     assert rec["fast_pallas"]["room_steps_per_s"] > 0
+    assert rec["fast_pallas_shade"]["room_steps_per_s"] > 0
 
 
 def test_bench_bad_input(tmp_path):

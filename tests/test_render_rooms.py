@@ -185,7 +185,8 @@ def test_render_capacity_skips_parked_geoms_and_changes_nothing(roomr_small):
 
 def test_tile_culling_keeps_every_winner(roomr_small):
     """The culled Pallas kernel skips most (tile, geom) pairs of a generated room, never the
-    geom a pixel sees (the scan's winner), and gives the scan's frame."""
+    geom a pixel sees (the scan's winner), and gives the scan's frame; so does the kernel
+    that also shades."""
     from envs import mjx_model
     from envs.camera import camera_rotation
     from envs.raycast_core import candidate_groups
@@ -206,9 +207,18 @@ def test_tile_culling_keeps_every_winner(roomr_small):
         pose = np.asarray(observe.agent_pose(f["agent_start"]), np.float32)
         pose[3] += turn
         pose = jnp.asarray(pose)
-        scan, kernel = (render(xpos, xmat, table, pose, cfg, chunk=c) for c in (1, "pallas-t8"))
+        scan, kernel, whole = (jax.jit(render, static_argnames="chunk")(
+            xpos, xmat, table, pose, cfg, chunk=c) for c in (1, "pallas-t8", "pallas-shade"))
         np.testing.assert_array_equal(np.asarray(kernel["geom_id"]), np.asarray(scan["geom_id"]))
         np.testing.assert_array_equal(np.asarray(kernel["depth"]), np.asarray(scan["depth"]))
+        # the whole frame in one kernel (envs.render_pallas): the same frame, up to rounding
+        np.testing.assert_array_equal(np.asarray(whole["geom_id"]), np.asarray(scan["geom_id"]))
+        np.testing.assert_allclose(np.asarray(whole["depth"]), np.asarray(scan["depth"]),
+                                   rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(whole["normal"]), np.asarray(scan["normal"]),
+                                   atol=1e-5)
+        diff = np.abs(np.asarray(whole["rgb"], int) - np.asarray(scan["rgb"], int))
+        assert (diff == 0).mean() > 0.99 and diff.max() <= 1
         rot = camera_rotation(pose)
         basis = jnp.stack([rot[:, 0], rot[:, 1], -rot[:, 2]])
         seen = tile_visits(xpos, xmat, table, pose[:3], basis, 32, 32, cfg.focal_px, tile)
