@@ -24,7 +24,7 @@ from jax.experimental import pallas as pl
 
 from envs import raycast_pallas as rp
 from envs.raycast_core import NO_HIT, candidate_groups, key_mask
-from envs.raytests import BOX, CAPSULE, PLANE, SPHERE
+from envs.raytests import BOX, PLANE, SPHERE
 
 # rows of the parameter block after raycast_pallas.PARAMS: origin - position (3, world),
 # rotation (9, row-major), colour (3), texture (4), type (1), geom id (1)

@@ -164,7 +164,7 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
             name = str(chunk) + ("+cap" if cap else "")
             try:
                 first, med = _time(fast, (data.geom_xpos, data.geom_xmat, tb, poses), reps)
-            except Exception as e:  # noqa: BLE001 -- the experimental kernel may not lower
+            except Exception as e:  # the experimental kernel may not lower on a backend
                 if not isinstance(chunk, str):
                     raise
                 rec["fast"][name] = {"error": f"{type(e).__name__}: {str(e)[:2000]}"}

@@ -7,7 +7,6 @@ import os
 import re
 import sys
 
-
 from eval.errors import UsageError
 
 

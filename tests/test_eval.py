@@ -75,7 +75,7 @@ def test_foreign_encoder_checkpoint_is_one_sentence(tmp_path):
 
 def test_compiled_programs_are_cached_on_disk(tmp_path):
     """The second run of a config loads the episode program from $CAVR_CACHE/jax and gives
-    the same rows; CAVR_JIT_CACHE=0 writes no cache."""
+    the same rows; CAVR_JIT_CACHE=0 sets no cache."""
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(CAVR_CACHE=str(tmp_path / "cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     args = ("--agent", "null", "--episodes", "4", "--batch", "4")
@@ -85,6 +85,22 @@ def test_compiled_programs_are_cached_on_disk(tmp_path):
     assert _eval(*args, "--out", str(tmp_path / "b"), env=env).returncode == 0
     assert (tmp_path / "a" / "episodes.csv").read_text() == (
         tmp_path / "b" / "episodes.csv").read_text()
-    off = dict(env, CAVR_CACHE=str(tmp_path / "off"), CAVR_JIT_CACHE="0")
-    assert _eval(*args, "--out", str(tmp_path / "c"), env=off).returncode == 0
-    assert not (tmp_path / "off" / "jax").exists()
+    import jax
+
+    from eval.cli import enable_compile_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    saved = dict(os.environ)
+    try:
+        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+        os.environ["CAVR_CACHE"] = str(tmp_path / "here")
+        os.environ["CAVR_JIT_CACHE"] = "0"
+        enable_compile_cache()
+        assert jax.config.jax_compilation_cache_dir == before  # turned off: nothing set
+        del os.environ["CAVR_JIT_CACHE"]
+        enable_compile_cache()
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "here" / "jax")
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+        jax.config.update("jax_compilation_cache_dir", before)

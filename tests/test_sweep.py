@@ -25,13 +25,10 @@ def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path):
         assert abs(metrics["sweep/by_value"][v]["unshuffle/success"]["mean"] - mean) < 1e-9
         assert abs(float(next(s for s in summary if s["epsilon_d"] == v)["success"]) - mean) < 1e-9
     # The value axis is vmapped inside the one program: value 3 gives what `cavr eval` gives.
-    outs = []
-    for name in ("eval_a", "eval_b"):
-        r = cli("eval", "--set", "epsilon_d=3", "--episodes", "2", "--batch", "2", *TINY,
-                 "--out", str(tmp_path / name))
-        assert r.returncode == 0, r.stderr
-        outs.append((tmp_path / name / "episodes.csv").read_text())
-    assert outs[0] == outs[1]  # same seed twice: identical episodes.csv
+    # (Same seed twice, identical episodes.csv: test_sharding's 1- and 4-device runs.)
+    r = cli("eval", "--set", "epsilon_d=3", "--episodes", "2", "--batch", "2", *TINY,
+            "--out", str(tmp_path / "eval_a"))
+    assert r.returncode == 0, r.stderr
     ev = read_csv(tmp_path / "eval_a" / "episodes.csv")
     sel = [x for x in rows if float(x["epsilon_d"]) == 3.0]
     for a, b in zip(ev, sel):
