@@ -79,6 +79,13 @@ def camera_rotation(pose: jax.Array) -> jax.Array:
     return jnp.stack([right, up, -fwd], axis=1)
 
 
+def camera_basis(pose: jax.Array) -> jax.Array:
+    """(3, 3) float32 rows right, up, forward (world vectors) of the camera at `pose`: the
+    basis of the ray caster's separable pixel rays ``x_j right + y_i up + f_px forward``."""
+    rot = camera_rotation(pose)
+    return jnp.stack([rot[:, 0], rot[:, 1], -rot[:, 2]])
+
+
 def pixel_directions_camera(cfg: CameraConfig) -> np.ndarray:
     """Unit ray directions of every pixel in camera axes (a trace-time constant).
 

@@ -141,50 +141,56 @@ def candidate_params(groups, geom_xpos, origin, basis, extra=None):
                             (0, int(pl.next_power_of_2(total)) - total)))
 
 
+def tiled_call(kern, inputs, dtypes, height, width, tile, interpret=None):
+    """Runs `kern(*input_refs, *output_refs)` once per ``tile x tile`` tile of a (height,
+    width) frame (``tile_rays`` gives a program its rays): each input is passed whole (its
+    shape a power of two per axis), each output is one value per pixel of a dtype in
+    `dtypes`; returns the outputs as (height, width) images. Interpret mode off the GPU."""
+    if tile <= 0 or tile & (tile - 1):
+        raise ValueError(f"tile must be a power of two, got {tile}")
+    tiles_y, tiles_x = -(-height // tile), -(-width // tile)
+    pix = tile * tile
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    outs = pl.pallas_call(
+        kern,
+        out_shape=[jax.ShapeDtypeStruct((tiles_y * tiles_x * pix,), d) for d in dtypes],
+        grid=(tiles_y * tiles_x,),
+        in_specs=[pl.BlockSpec(x.shape, lambda i, nd=x.ndim: (0,) * nd) for x in inputs],
+        out_specs=[pl.BlockSpec((pix,), lambda i: (i,)) for _ in dtypes],
+        interpret=interpret,
+    )(*inputs)
+    return [o.reshape(tiles_y, tiles_x, tile, tile).transpose(0, 2, 1, 3).reshape(
+        tiles_y * tile, tiles_x * tile)[:height, :width] for o in outs]
+
+
 def grid_keys(geom_xpos, geom_xmat, table, origin, basis, height, width, fpx,
               tile: int = 16, cull: bool = True, interpret: bool | None = None):
     """Packed keys (H, W) and (ids (N,), mask) of one room's pinhole grid (one kernel)."""
-    if tile <= 0 or tile & (tile - 1):
-        raise ValueError(f"tile must be a power of two, got {tile}")
     groups, total = candidate_groups(geom_xpos, geom_xmat, table, origin, basis)
     if total == 0:
         return jnp.full((height, width), NO_HIT, jnp.int32), jnp.zeros(1, jnp.int32), 0
     mask = key_mask(total)
     params = candidate_params(groups, geom_xpos, origin, basis)
-    static_groups = tuple((g["type"], g["first"], g["n"]) for g in groups)
-    tiles_y, tiles_x = -(-height // tile), -(-width // tile)
-    if interpret is None:
-        interpret = jax.default_backend() != "gpu"
-    kern = functools.partial(_kernel, groups=static_groups, mask=mask, width=width,
-                             height=height, fpx=float(fpx), tile=tile, cull=cull)
-    keys = pl.pallas_call(
-        kern,
-        out_shape=jax.ShapeDtypeStruct((tiles_y * tiles_x * tile * tile,), jnp.int32),
-        grid=(tiles_y * tiles_x,),
-        in_specs=[pl.BlockSpec(params.shape, lambda i: (0, 0))],
-        out_specs=pl.BlockSpec((tile * tile,), lambda i: (i,)),
-        interpret=interpret,
-    )(params)
-    keys = keys.reshape(tiles_y, tiles_x, tile, tile).transpose(0, 2, 1, 3)
-    ids = jnp.concatenate([g["ids"] for g in groups])
-    return keys.reshape(tiles_y * tile, tiles_x * tile)[:height, :width], ids, mask
+    kern = functools.partial(_kernel, groups=tuple((g["type"], g["first"], g["n"])
+                                                   for g in groups),
+                             mask=mask, width=width, height=height, fpx=float(fpx), tile=tile,
+                             cull=cull)
+    (keys,) = tiled_call(kern, [params], [jnp.int32], height, width, tile, interpret)
+    return keys, jnp.concatenate([g["ids"] for g in groups]), mask
 
 
 def tile_visits(geom_xpos, geom_xmat, table, origin, basis, height, width, fpx,
                 tile: int = 16) -> np.ndarray:
     """(tiles, N) bool: which candidates the culled kernel tests on which tile (NumPy, for
     tests and the benchmark's culling rate)."""
-    groups, _ = candidate_groups(geom_xpos, geom_xmat, table, origin, basis)
-    pos = np.asarray(geom_xpos, np.float32)
-    b = np.asarray(basis, np.float32)
-    v = np.concatenate([(pos[np.asarray(g["ids"])] - np.asarray(origin)) @ b.T for g in groups])
-    r = np.concatenate([np.asarray(bounding_radius(g["type"], g["s"])) for g in groups])
-    vis = np.concatenate([np.asarray(g["vis"]) for g in groups])
+    groups, total = candidate_groups(geom_xpos, geom_xmat, table, origin, basis)
+    params = candidate_params(groups, geom_xpos, origin, basis)[:, :total]  # the kernel's
+    v, r, vis = (params[16], params[17], params[18]), params[19], params[15] > 0.5
     tiles_x = -(-width // tile)
     n_tiles = -(-height // tile) * tiles_x
-    out = np.zeros((n_tiles, v.shape[0]), bool)
+    out = np.zeros((n_tiles, total), bool)
     for i in range(n_tiles):
         cone = _tile_cone(jnp.int32(i), tiles_x, tile, width, height, jnp.float32(fpx))
-        out[i] = np.asarray(_sees(tuple(jnp.asarray(v[:, a]) for a in range(3)), jnp.asarray(r),
-                                  *cone)) & vis
+        out[i] = np.asarray(_sees(v, r, *cone) & vis)
     return out

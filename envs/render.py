@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs.camera import CameraConfig, camera_rotation
+from envs.camera import CameraConfig, camera_basis
 from envs.raycast_core import nearest
 from envs.raytests import BOX, CAPSULE, PLANE, SPHERE, SUPPORTED_TYPES  # noqa: F401 (re-exported)
 
@@ -159,14 +159,13 @@ def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
       dist (H, W) along the unit rays (inf on a miss), geom_id (H, W), unit dirs (H, W, 3).
     """
     h, w = cfg.height, cfg.width
-    rot_cam = camera_rotation(pose)
-    right, up, fwd = rot_cam[:, 0], rot_cam[:, 1], -rot_cam[:, 2]
+    basis = camera_basis(pose)
+    right, up, fwd = basis
     xj = jnp.asarray(np.arange(w, dtype=np.float32) + 0.5 - w / 2)[None, :]  # (1, W)
     yi = -jnp.asarray(np.arange(h, dtype=np.float32) + 0.5 - h / 2)[:, None]  # (H, 1)
     fpx = jnp.float32(cfg.focal_px)
     dworld = tuple(xj * right[a] + yi * up[a] + fpx * fwd[a] for a in range(3))
     norm2 = xj * xj + yi * yi + fpx * fpx
-    basis = jnp.stack([right, up, fwd])
     if isinstance(chunk, str):  # experimental: one Pallas kernel (envs.raycast_pallas)
         from envs.raycast_core import decode
         from envs.raycast_pallas import SPECS, grid_keys

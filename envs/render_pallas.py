@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import functools
 
-import jax
 import jax.numpy as jnp
 from jax import lax
-from jax.experimental import pallas as pl
 
 from envs import raycast_pallas as rp
+from envs import render as R
+from envs.camera import camera_basis
 from envs.raycast_core import NO_HIT, candidate_groups, key_mask
 from envs.raytests import BOX, PLANE, SPHERE
 
@@ -72,20 +72,16 @@ def _mod2(x):
 
 def texture(q, in_face, kind, freq, contrast, phase):
     """Texture factor of local points q: ``envs.render._texture`` element-wise."""
-    from envs.render import TEX_CHECKER, TEX_STRIPES
-
     checker = _mod2(sum(jnp.floor(q[k] * freq + phase) * in_face[k] for k in range(3)))
     stripes = _mod2(jnp.floor((q[0] * in_face[0] + q[1] * in_face[1] + q[2] * in_face[2])
                               * freq + phase))
-    pattern = jnp.where(jnp.abs(kind - TEX_CHECKER) < 0.5, checker,
-                        jnp.where(jnp.abs(kind - TEX_STRIPES) < 0.5, stripes, 0.0))
+    pattern = jnp.where(jnp.abs(kind - R.TEX_CHECKER) < 0.5, checker,
+                        jnp.where(jnp.abs(kind - R.TEX_STRIPES) < 0.5, stripes, 0.0))
     return 1.0 - jnp.clip(contrast, 0.0, 1.0) * pattern
 
 
 def _kernel(p_ref, cam_ref, *out_refs, groups, mask, width, height, fpx, tile, cull,
             max_range):
-    from envs import render as R
-
     xj, yi, f, norm2, cone = rp.tile_rays(width, height, fpx, tile)
     key = rp.search(p_ref, xj, yi, f, norm2, cone, groups, mask, cull)
     found = key != NO_HIT
@@ -124,18 +120,13 @@ def _kernel(p_ref, cam_ref, *out_refs, groups, mask, width, height, fpx, tile, c
 def grid_render(geom_xpos, geom_xmat, table, pose, cfg, tile: int = 16, cull: bool = True,
                 interpret: bool | None = None) -> dict:
     """``envs.render.render``'s outputs for one room's pinhole camera, from one kernel."""
-    from envs.camera import camera_rotation
-
     h, w = cfg.height, cfg.width
     pose = jnp.asarray(pose, jnp.float32)
     origin = pose[:3]
-    rot_cam = camera_rotation(pose)
-    basis = jnp.stack([rot_cam[:, 0], rot_cam[:, 1], -rot_cam[:, 2]])
+    basis = camera_basis(pose)
     groups, total = candidate_groups(geom_xpos, geom_xmat, table, origin, basis)
     if total == 0:  # nothing to hit: the scan path's empty frame
-        from envs.render import render
-
-        return render(geom_xpos, geom_xmat, table, pose, cfg)
+        return R.render(geom_xpos, geom_xmat, table, pose, cfg)
     pos = jnp.asarray(geom_xpos, jnp.float32)
     rot = jnp.asarray(geom_xmat, jnp.float32).reshape(-1, 3, 3)
     for g in groups:
@@ -143,26 +134,12 @@ def grid_render(geom_xpos, geom_xmat, table, pose, cfg, tile: int = 16, cull: bo
                  tex=table.texture[g["ids"]])
     params = rp.candidate_params(groups, geom_xpos, origin, basis, extra=_extra)
     cam = jnp.pad(basis.reshape(9), (0, 7))
-    tiles_y, tiles_x = -(-h // tile), -(-w // tile)
-    pix = tile * tile
-    if interpret is None:
-        interpret = jax.default_backend() != "gpu"
     kern = functools.partial(
         _kernel, groups=tuple((g["type"], g["first"], g["n"]) for g in groups),
         mask=key_mask(total), width=w, height=h, fpx=float(cfg.focal_px), tile=tile,
         cull=cull, max_range=float(cfg.max_range))
-    shapes = [jax.ShapeDtypeStruct((tiles_y * tiles_x * pix,),
-                                   jnp.int32 if name == "geom_id" else jnp.float32)
-              for name in OUTPUTS]
-    outs = pl.pallas_call(
-        kern, out_shape=shapes, grid=(tiles_y * tiles_x,),
-        in_specs=[pl.BlockSpec(params.shape, lambda i: (0, 0)),
-                  pl.BlockSpec(cam.shape, lambda i: (0,))],
-        out_specs=[pl.BlockSpec((pix,), lambda i: (i,)) for _ in OUTPUTS],
-        interpret=interpret,
-    )(params, cam)
-    img = {name: o.reshape(tiles_y, tiles_x, tile, tile).transpose(0, 2, 1, 3).reshape(
-        tiles_y * tile, tiles_x * tile)[:h, :w] for name, o in zip(OUTPUTS, outs)}
+    dtypes = [jnp.int32 if name == "geom_id" else jnp.float32 for name in OUTPUTS]
+    img = dict(zip(OUTPUTS, rp.tiled_call(kern, [params, cam], dtypes, h, w, tile, interpret)))
     colour = jnp.stack([img["r"], img["g"], img["b"]], -1)
     return {"depth": img["depth"],
             "rgb": jnp.round(jnp.clip(colour, 0.0, 1.0) * 255.0).astype(jnp.uint8),

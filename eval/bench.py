@@ -52,8 +52,9 @@ def main(argv) -> int:
                    help="comma-separated fast-path chunk sizes (candidate geoms per scan step; "
                         "none = a whole type at once; pallas = the experimental one-kernel "
                         "search with tile culling, pallas-nocull without, pallas-t8 on 8x8 "
-                        "tiles, pallas-shade search and shading in one kernel), each timed with and without the scene's render capacity "
-                        "(the Pallas variants with it only)")
+                        "tiles, pallas-shade search and shading in one kernel), each timed "
+                        "with and without the scene's render capacity (the Pallas variants "
+                        "with it only)")
     r.add_argument("--skip-ref", action="store_true")
     r.add_argument("--phases", action="store_true",
                    help="instead: time the nearest-hit search and the whole render apart "
@@ -83,9 +84,10 @@ def main(argv) -> int:
             chunks = tuple(bench_render._chunk(c.strip()) for c in a.chunks.split(","))
         except ValueError:
             from eval.errors import UsageError
-            raise UsageError(f"--chunks takes positive integers, none, pallas, pallas-nocull, "
-                             f"pallas-t8 or pallas-shade, got "
-                             f"'{a.chunks}'.") from None
+            from envs.raycast_pallas import SPECS
+
+            raise UsageError(f"--chunks takes positive integers, none, {', '.join(SPECS)}; "
+                             f"got '{a.chunks}'.") from None
         if a.phases:
             rec = bench_render.phases(a.batch, a.resolution, chunks[0], a.reps,
                                       scene_fn=roomr_scene)

@@ -192,19 +192,16 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
 def tile_tests_fraction(data, table, poses, cfg, tile, capacity, rooms: int = 8) -> float:
     """Mean fraction of (tile, candidate) pairs the culled Pallas kernel tests, over the
     first `rooms` rooms of the batch (with the render capacity)."""
-    from envs.camera import camera_rotation
+    from envs.camera import camera_basis
 
     tb = dataclasses.replace(table, capacity=capacity)
+    axes = table_axes(tb)
+    batched = [k for k in ("size", "rgba", "texture", "active") if getattr(axes, k) == 0]
     fractions = []
     for b in range(min(rooms, poses.shape[0])):
-        axes = table_axes(tb)
-        room = dataclasses.replace(tb, **{k: getattr(tb, k)[b] for k in ("size", "rgba",
-                                                                      "texture", "active")
-                                         if getattr(axes, k) == 0})
-        rot = camera_rotation(poses[b])
-        basis = jnp.stack([rot[:, 0], rot[:, 1], -rot[:, 2]])
-        seen = tile_visits(data.geom_xpos[b], data.geom_xmat[b], room, poses[b, :3], basis,
-                           cfg.height, cfg.width, cfg.focal_px, tile)
+        room = dataclasses.replace(tb, **{k: getattr(tb, k)[b] for k in batched})
+        seen = tile_visits(data.geom_xpos[b], data.geom_xmat[b], room, poses[b, :3],
+                           camera_basis(poses[b]), cfg.height, cfg.width, cfg.focal_px, tile)
         fractions.append(seen.mean())
     return float(np.mean(fractions))
 

@@ -73,7 +73,7 @@ def test_foreign_encoder_checkpoint_is_one_sentence(tmp_path):
     assert str(bad) in r.stderr
 
 
-def test_compiled_programs_are_cached_on_disk(tmp_path):
+def test_compiled_programs_are_cached_on_disk(tmp_path, monkeypatch):
     """The second run of a config loads the episode program from $CAVR_CACHE/jax and gives
     the same rows; CAVR_JIT_CACHE=0 sets no cache."""
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
@@ -90,17 +90,14 @@ def test_compiled_programs_are_cached_on_disk(tmp_path):
     from eval.cli import enable_compile_cache
 
     before = jax.config.jax_compilation_cache_dir
-    saved = dict(os.environ)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("CAVR_CACHE", str(tmp_path / "here"))
+    monkeypatch.setenv("CAVR_JIT_CACHE", "0")
     try:
-        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
-        os.environ["CAVR_CACHE"] = str(tmp_path / "here")
-        os.environ["CAVR_JIT_CACHE"] = "0"
         enable_compile_cache()
         assert jax.config.jax_compilation_cache_dir == before  # turned off: nothing set
-        del os.environ["CAVR_JIT_CACHE"]
+        monkeypatch.delenv("CAVR_JIT_CACHE")
         enable_compile_cache()
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "here" / "jax")
     finally:
-        os.environ.clear()
-        os.environ.update(saved)
         jax.config.update("jax_compilation_cache_dir", before)

@@ -188,7 +188,7 @@ def test_tile_culling_keeps_every_winner(roomr_small):
     geom a pixel sees (the scan's winner), and gives the scan's frame; so does the kernel
     that also shades."""
     from envs import mjx_model
-    from envs.camera import camera_rotation
+    from envs.camera import camera_basis
     from envs.raycast_core import candidate_groups
     from envs.raycast_pallas import tile_visits
     from envs.render import render
@@ -219,8 +219,7 @@ def test_tile_culling_keeps_every_winner(roomr_small):
                                    atol=1e-5)
         diff = np.abs(np.asarray(whole["rgb"], int) - np.asarray(scan["rgb"], int))
         assert (diff == 0).mean() > 0.99 and diff.max() <= 1
-        rot = camera_rotation(pose)
-        basis = jnp.stack([rot[:, 0], rot[:, 1], -rot[:, 2]])
+        basis = camera_basis(pose)
         seen = tile_visits(xpos, xmat, table, pose[:3], basis, 32, 32, cfg.focal_px, tile)
         groups, _ = candidate_groups(xpos, xmat, table, pose[:3], basis)
         ids = np.concatenate([np.asarray(g["ids"]) for g in groups])
