@@ -19,6 +19,7 @@ from envs.quiet_mjx import mjx
 
 from envs import mjx_model
 from envs import template as tp
+from envs.batching import per_room
 from envs.settle import FLOOR_TOLERANCE, MAX_FINAL_SPEED
 
 DEFAULT_STEPS = 300  # 1.5 s at the template's 5 ms timestep
@@ -60,7 +61,7 @@ def settle(family: str, mx: mjx.Model, fields: dict, qpos: jax.Array, obj_active
     """
     m = mjx_model.with_fields(mx, fields)
     hq, hv = hold_masks(family, obj_active)
-    d0 = mjx.make_data(m).replace(qpos=qpos)
+    d0 = per_room(mjx.make_data(m).replace(qpos=qpos), qpos)
 
     def body(d, _):
         d = mjx.step(m, d)

@@ -29,6 +29,7 @@ from envs import env as E
 from envs import metrics as mt
 from envs import template as tp
 from envs import truth
+from envs.batching import per_room
 from envs.camera import CameraConfig, backproject
 from envs.objects import FAMILIES as SHAPE_FAMILIES
 
@@ -176,18 +177,6 @@ def category_labels(cfg: EpisodeConfig, task: E.Task, centroid, valid, qpos, noi
     return jnp.where(valid, jnp.where(flip, rand, label), -1)
 
 
-def _per_room(tree, witness):
-    """`tree` with every leaf marked as varying over the vmapped rooms, like `witness`.
-
-    A scan under `vmap` whose initial carry holds room-independent leaves (zeros, constants)
-    that the body makes per-room is batched twice or more (JAX re-batches the body until the
-    carry's batched leaves stop changing, nested scans included); marking the carry up front
-    makes it once, which cuts the episode program's trace time. `where(p, x, x)` is `x`:
-    a no-op outside `vmap`, and XLA drops the select."""
-    same = jnp.ravel(witness)[0] == jnp.ravel(witness)[0]
-    return jax.tree.map(lambda x: jnp.where(same, x, x), tree)
-
-
 def _walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, keep: str):
     """The walkthrough stage: (final env state, agent state, closest distance per object,
     floor cells seen, per-step records). `keep` (static): "none", "frames" (depth, rgb,
@@ -212,7 +201,7 @@ def _walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, keep: st
     init = (E.reset(ecfg, task, E.WALKTHROUGH), exploration.init_agent_state(xcfg, key),
             jnp.full(cfg.layout().cap.objects, jnp.inf),
             jnp.zeros(task.fields["reachable"].shape, bool))
-    init = _per_room(init, key)
+    init = per_room(init, key)
     (ws, ag, close, floor), rec = jax.lax.scan(body, init, None, length=cfg.walk_steps + 1)
     return ws, ag, close, floor, rec
 
@@ -252,7 +241,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     start_state = E.final_metric_states(ecfg, us)
     ag = retrace.start_retrace(ag, xcfg)
     cloud = changes.empty_diff_cloud(dcfg)
-    (us, ag, cloud), unsh_rec = jax.lax.scan(unsh_body, _per_room((us, ag, cloud), key), None,
+    (us, ag, cloud), unsh_rec = jax.lax.scan(unsh_body, per_room((us, ag, cloud), key), None,
                                              length=cfg.unshuffle_steps + 1)
     aligned = unsh_rec["aligned"] if record else unsh_rec
     unshuffle_steps = us.steps
@@ -302,7 +291,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
                    "goal": ex.goal, "done": us.done}
         return (E.step(ecfg, us, a, pt), ag, ex), rec
 
-    (us, ag, ex), rearr_rec = jax.lax.scan(rearr_body, _per_room((us, ag, ex), key), None,
+    (us, ag, ex), rearr_rec = jax.lax.scan(rearr_body, per_room((us, ag, ex), key), None,
                                            length=cfg.rearrange_steps)
     rearrange_steps = us.steps
     us = E.settle_state(ecfg, us, cfg.settle_steps)
