@@ -129,6 +129,7 @@ def _observe(cfg: EnvConfig, state: State, success) -> dict:
         st = _static(cfg.family)
         m = mjx_model.with_fields(st["mx"], f)
         d = mjx.kinematics(m, mjx.make_data(m).replace(qpos=state.qpos))
+        xpos, xmat = d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3)
         table = observe.room_table(cfg.family, f)
         frame = render_ref(st["mx"], d, pose, cfg.camera, geom_size=f["geom_size"],
                            geom_rgba=f["geom_rgba"], active=table.active)
@@ -140,7 +141,10 @@ def _observe(cfg: EnvConfig, state: State, success) -> dict:
     return {"rgb": frame["rgb"], "depth": frame["depth"],
             "pose": pose_of(state.xy, state.heading, state.pitch),
             "action_success": jnp.asarray(success, bool), "holding": state.held >= 0,
-            "_geom_id": frame["geom_id"]}
+            "_geom_id": frame["geom_id"],
+            # the kinematics of this observation's configuration: the next step's collision
+            # and interaction tests start from the same qpos, so they reuse it
+            "_geom_xpos": xpos, "_geom_xmat": xmat}
 
 
 def agent_view(obs: dict) -> dict:
@@ -223,7 +227,12 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     active = ~state.done
     interact = active & (state.stage == UNSHUFFLE)
     yaw = state.heading * (jnp.pi / 2)
-    xpos, xmat = _kinematics(cfg, f, state.qpos)  # once per step: collision and interactions
+    # the kinematics of state.qpos (collision and interactions): the observation's, when the
+    # state was observed (reset, step), else computed
+    if "_geom_xpos" in state.obs:
+        xpos, xmat = state.obs["_geom_xpos"], state.obs["_geom_xmat"]
+    else:
+        xpos, xmat = _kinematics(cfg, f, state.qpos)
 
     # Navigation.
     ahead = state.xy + STEP * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])

@@ -30,7 +30,8 @@ def test_import_boundaries(package):
 def test_agent_observation_has_no_ground_truth():
     from envs import env as E
 
-    keys = {"rgb", "depth", "pose", "action_success", "holding", "_geom_id"}
+    keys = {"rgb", "depth", "pose", "action_success", "holding", "_geom_id", "_geom_xpos",
+            "_geom_xmat"}
     view = E.agent_view({k: None for k in keys})
     assert set(view) == {"rgb", "depth", "pose", "action_success", "holding"}
 
