@@ -1,13 +1,18 @@
 """Scene generator, object library, template slots and the batched MJX model."""
 
+import functools
 import hashlib
 
+import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 from envs import dataset as ds
 from envs import mjx_model, objects, template
 from envs.fields import scene_fields
+from envs.quiet_mjx import mjx
 from envs.scene import CAPACITY, generate_scene
 
 
@@ -124,3 +129,36 @@ def test_apartments_with_different_room_counts_share_one_trace():
         out = fn(f, a["start_qpos"][rr])
         assert np.all(np.isfinite(np.asarray(out[0])))
     assert fn._cache_size() - before == 1
+
+
+def test_flat_kinematics_equals_mjx_and_c_kinematics(roomr_small):
+    """`mjx_model.kinematics` (the flat templates' own arithmetic) against `mjx.kinematics`
+    on rooms and apartments, goal and start states, and against MuJoCo's C kinematics."""
+    m2, _ = ds.generate("mrmir", "val", episodes=2, seed=0, workers=1)
+    for family, arrays in (("roomr", roomr_small[0]), ("mrmir", m2)):
+        mx = mjx_model.template(family)
+        assert mjx_model._joint_layout(mx) is not None  # the fast path is taken
+        rows = np.arange(2)
+        s = arrays["scene_index"][rows]
+        f = mjx_model.device_fields({k: arrays[k][s] for k in mjx_model.MODEL_FIELDS})
+        for qpos in (arrays["start_qpos"][rows], arrays["goal_qpos"][s]):
+            fast = jax.vmap(functools.partial(mjx_model.kinematics, mx))(f, qpos)
+            ref = jax.vmap(functools.partial(mjx_model.mjx_kinematics, mx))(f, qpos)
+            for a, b in zip(fast, ref):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-5)
+        scene = {k: arrays[k][s[1]] for k in ds.SCENE_KEYS}
+        xpos_c, xmat_c = mjx_model.c_kinematics(family, scene, qpos[1].astype(float))
+        np.testing.assert_allclose(np.asarray(fast[0][1]), xpos_c, atol=2e-4)
+        np.testing.assert_allclose(np.asarray(fast[1][1]), xmat_c, atol=2e-4)
+
+
+def test_kinematics_falls_back_to_mjx_for_other_trees():
+    xml = """<mujoco><worldbody><body><joint type="hinge"/><geom size=".1"/>
+      <body pos="0 0 1"><joint type="slide"/><geom size=".1"/></body></body>
+      </worldbody></mujoco>"""
+    mx = mjx.put_model(mujoco.MjModel.from_xml_string(xml))
+    assert mjx_model._joint_layout(mx) is None  # a body two levels down
+    fields = {k: getattr(mx, k) for k in mjx_model.MODEL_FIELDS}
+    out = mjx_model.kinematics(mx, fields, jnp.array([0.3, 0.2]))
+    ref = mjx_model.mjx_kinematics(mx, fields, jnp.array([0.3, 0.2]))
+    np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(ref[0]))
