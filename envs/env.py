@@ -192,22 +192,29 @@ def _point_box_distance(p, centre, rot, half):
     return jnp.linalg.norm(jnp.maximum(jnp.abs(local) - half, 0.0), axis=-1)
 
 
-def _in_view(cam, pose, xpos, xmat, table, centres, geom_map, radius, cfg: EnvConfig):
-    """(K,) bool: the centre of slot k is in the camera's field of view and the ray to it
-    first meets slot k itself (or nothing before reaching it). Independent of resolution."""
+def _in_view(cam, pose, xpos, xmat, table, groups, cfg: EnvConfig):
+    """For each group `(centres (K, 3), geom_map (G,), radius (K,))`, a (K,) bool: the
+    centre of slot k is in the camera's field of view and the ray to it first meets slot k
+    itself (or nothing before reaching it). All groups' rays are cast in one `raycast` (one
+    origin). Independent of resolution."""
+    centres = jnp.concatenate([c for c, _, _ in groups])
     v = centres - cam
     dist = jnp.linalg.norm(v, axis=-1)
     dirs = v / jnp.maximum(dist, 1e-6)[:, None]
     t, gid = raycast(xpos, xmat, table, cam, dirs, chunk=cfg.ray_chunk)
-    owner = jnp.where(gid >= 0, jnp.asarray(geom_map)[jnp.maximum(gid, 0)], -1)
-    k = jnp.arange(centres.shape[0])
-    clear = (owner == k) | (t >= dist - radius)
     local = v @ camera_rotation(pose)  # camera axes: right, up, backward
     half_fov = jnp.tan(jnp.deg2rad(cfg.camera.fovy_deg) / 2)
     ahead = -local[:, 2]
     in_fov = (ahead > 0) & (jnp.abs(local[:, 0]) <= half_fov * ahead) & (
         jnp.abs(local[:, 1]) <= half_fov * ahead)
-    return clear & in_fov
+    out, start = [], 0
+    for c, geom_map, radius in groups:
+        sl = slice(start, start + c.shape[0])
+        owner = jnp.where(gid[sl] >= 0, jnp.asarray(geom_map)[jnp.maximum(gid[sl], 0)], -1)
+        clear = (owner == jnp.arange(c.shape[0])) | (t[sl] >= dist[sl] - radius)
+        out.append(clear & in_fov[sl])
+        start += c.shape[0]
+    return out
 
 
 def _visible_slots(geom_id, geom_map, n):
@@ -255,12 +262,11 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     og = jnp.asarray(lay.openable_geoms)
     pose = pose_of(state.xy, state.heading, state.pitch)
     top = pos + jnp.einsum("nij,j->ni", rot, jnp.array([0.0, 0.0, 0.8])) * half[:, 2:3]
-    vis_obj = (_in_view(cam, pose, xpos, xmat, table, pos, jnp.asarray(st["geom_obj"]),
-                        jnp.max(half, -1), cfg)
-               | _in_view(cam, pose, xpos, xmat, table, top, jnp.asarray(st["geom_obj"]),
-                          0.2 * half[:, 2], cfg))
-    vis_open = _in_view(cam, pose, xpos, xmat, table, xpos[og], jnp.asarray(st["geom_open"]),
-                        jnp.max(f["geom_size"][og], -1), cfg)
+    centre_seen, top_seen, vis_open = _in_view(
+        cam, pose, xpos, xmat, table,
+        [(pos, st["geom_obj"], jnp.max(half, -1)), (top, st["geom_obj"], 0.2 * half[:, 2]),
+         (xpos[og], st["geom_open"], jnp.max(f["geom_size"][og], -1))], cfg)
+    vis_obj = centre_seen | top_seen
     # ... or some pixel of the current frame shows it
     gid = state.obs["_geom_id"]
     vis_obj = vis_obj | _visible_slots(gid, st["geom_obj"], lay.cap.objects)
