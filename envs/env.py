@@ -93,6 +93,8 @@ class State:
     placed: jax.Array  # (N,) bool, objects put down without the snap (settled at the end)
     steps: jax.Array  # () int32
     done: jax.Array  # () bool
+    # the observation of this qpos and pose (reset and step render it; step reuses its
+    # kinematics), so a state whose qpos is replaced by hand is observed again before a step
     obs: dict
 
 
@@ -224,35 +226,11 @@ def _visible_slots(geom_id, geom_map, n):
     return jnp.zeros(n + 1, bool).at[jnp.where(slot >= 0, slot, n)].set(True)[:n]
 
 
-def step(cfg: EnvConfig, state: State, action, point) -> State:
-    """Applies one action (int id, (3,) world point) to one room."""
+def _interact(cfg: EnvConfig, state: State, action, point, interact, xpos, xmat):
+    """PICKUP, DROP and OPEN_CLOSE of one step: (qpos, held, held_quat, placed, ok)."""
     st = _static(cfg.family)
     lay = st["lay"]
     f = state.task.fields
-    action = jnp.asarray(action, jnp.int32)
-    point = jnp.asarray(point, jnp.float32)
-    active = ~state.done
-    interact = active & (state.stage == UNSHUFFLE)
-    yaw = state.heading * (jnp.pi / 2)
-    # the kinematics of state.qpos (collision and interactions): the observation's, when the
-    # state was observed (reset, step), else computed
-    if "_geom_xpos" in state.obs:
-        xpos, xmat = state.obs["_geom_xpos"], state.obs["_geom_xmat"]
-    else:
-        xpos, xmat = _kinematics(cfg, f, state.qpos)
-
-    # Navigation.
-    ahead = state.xy + STEP * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
-    ahead = jnp.round(ahead / STEP) * STEP
-    move_ok = active & (action == A.MOVE_AHEAD) & ~_blocked(cfg, state, ahead, (xpos, xmat))
-    xy = jnp.where(move_ok, ahead, state.xy)
-    turn = jnp.where(action == A.ROTATE_LEFT, 1, jnp.where(action == A.ROTATE_RIGHT, -1, 0))
-    heading = jnp.where(active, (state.heading + turn) % 4, state.heading)
-    look = jnp.where(action == A.LOOK_UP, 1, jnp.where(action == A.LOOK_DOWN, -1, 0))
-    new_pitch = state.pitch + look
-    look_ok = active & (look != 0) & (new_pitch >= PITCH_MIN) & (new_pitch <= PITCH_MAX)
-    pitch = jnp.where(look_ok, new_pitch, state.pitch)
-
     # Object boxes and what is visible in the current frame.
     cam = jnp.array([state.xy[0], state.xy[1], CAMERA_HEIGHT])
     pos, quat = truth.object_poses(lay, state.qpos)
@@ -322,10 +300,51 @@ def step(cfg: EnvConfig, state: State, action, point) -> State:
     open_ok = interact & (action == A.OPEN_CLOSE) & jnp.any(o_cand)
     qpos = jnp.where(open_ok, qpos.at[oq].set(target), qpos)
 
+    return qpos, held, held_quat, placed, pick_ok | drop_ok | open_ok
+
+
+def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True) -> State:
+    """Applies one action (int id, (3,) world point) to one room.
+
+    `interactions` (static): False for a stage whose agent only navigates (the walkthrough,
+    the unshuffle's retrace): PICKUP, DROP and OPEN_CLOSE then fail as they do outside the
+    unshuffle stage, and the step's program has no visibility or drop ray casts."""
+    f = state.task.fields
+    action = jnp.asarray(action, jnp.int32)
+    point = jnp.asarray(point, jnp.float32)
+    active = ~state.done
+    interact = active & (state.stage == UNSHUFFLE)
+    yaw = state.heading * (jnp.pi / 2)
+    # the kinematics of state.qpos (collision and interactions): the observation's, when the
+    # state was observed (reset, step), else computed
+    if "_geom_xpos" in state.obs:
+        xpos, xmat = state.obs["_geom_xpos"], state.obs["_geom_xmat"]
+    else:
+        xpos, xmat = _kinematics(cfg, f, state.qpos)
+
+    # Navigation.
+    ahead = state.xy + STEP * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+    ahead = jnp.round(ahead / STEP) * STEP
+    move_ok = active & (action == A.MOVE_AHEAD) & ~_blocked(cfg, state, ahead, (xpos, xmat))
+    xy = jnp.where(move_ok, ahead, state.xy)
+    turn = jnp.where(action == A.ROTATE_LEFT, 1, jnp.where(action == A.ROTATE_RIGHT, -1, 0))
+    heading = jnp.where(active, (state.heading + turn) % 4, state.heading)
+    look = jnp.where(action == A.LOOK_UP, 1, jnp.where(action == A.LOOK_DOWN, -1, 0))
+    new_pitch = state.pitch + look
+    look_ok = active & (look != 0) & (new_pitch >= PITCH_MIN) & (new_pitch <= PITCH_MAX)
+    pitch = jnp.where(look_ok, new_pitch, state.pitch)
+
+    if interactions:
+        qpos, held, held_quat, placed, handled = _interact(cfg, state, action, point, interact,
+                                                           xpos, xmat)
+    else:  # a navigation-only stage: no visibility or drop rays in its program
+        qpos, held, held_quat, placed = state.qpos, state.held, state.held_quat, state.placed
+        handled = jnp.bool_(False)
+
     done_now = active & (action == A.DONE)
     valid_action = (action >= 0) & (action < A.NUM_ACTIONS)
     success = valid_action & (move_ok | ((action == A.ROTATE_LEFT) | (action == A.ROTATE_RIGHT))
-                              & active | look_ok | pick_ok | drop_ok | open_ok | done_now)
+                              & active | look_ok | handled | done_now)
     heading = jnp.where(valid_action, heading, state.heading)
     new = state.replace(qpos=qpos, xy=xy, heading=heading, pitch=pitch, held=held,
                         held_quat=held_quat, placed=placed,

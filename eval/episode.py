@@ -196,7 +196,7 @@ def _walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, keep: st
         if keep == "record":
             rec = rec + ({"observation_distance": ag.map.observation_distance,
                           "obstacle": ag.map.obstacle, "action": a, "done": ws.done},)
-        return (E.step(ecfg, ws, a, zero3), ag, close, floor), rec
+        return (E.step(ecfg, ws, a, zero3, interactions=False), ag, close, floor), rec
 
     init = (E.reset(ecfg, task, E.WALKTHROUGH), exploration.init_agent_state(xcfg, key),
             jnp.full(cfg.layout().cap.objects, jnp.inf),
@@ -235,7 +235,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
             rec = {"aligned": k >= 0, "frame": k, "pose": obs["pose"], "rgb": obs["rgb"],
                    "moved_count": cloud.moved.count, "protruding_count": cloud.protruding.count,
                    "done": us.done}
-        return (E.step(ecfg, us, a, zero3), ag, cloud), rec
+        return (E.step(ecfg, us, a, zero3, interactions=False), ag, cloud), rec
 
     us = E.reset(ecfg, task, E.UNSHUFFLE)
     start_state = E.final_metric_states(ecfg, us)

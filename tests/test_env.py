@@ -119,6 +119,15 @@ def test_pickup_and_snap_drop_fix_a_moved_object(roomr_small, fns):
     assert not bool(far.obs["action_success"])  # the point is not near the object
     p = step(v, A.PICKUP, now[i])
     assert bool(p.obs["action_success"]) and bool(p.obs["holding"]) and int(p.held) == i
+    # a navigation-only step (the walkthrough's and the retrace's) refuses the same pickup and
+    # turns exactly as the full step does
+    nav_step = jax.jit(functools.partial(E.step, CFG, interactions=False))
+    n = nav_step(v, A.PICKUP, now[i])
+    assert not bool(n.obs["action_success"]) and int(n.held) == -1
+    np.testing.assert_array_equal(np.asarray(n.qpos), np.asarray(v.qpos))
+    for a, b in zip(jax.tree.leaves(nav_step(v, A.ROTATE_LEFT, now[i])),
+                    jax.tree.leaves(step(v, A.ROTATE_LEFT, now[i]))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert _energy(p)[i] == 1.0  # held: missing until put down
     # a pose from which the goal place is visible: find it with the object shown at its goal
     adr = jnp.asarray(lay.obj_qpos[i]) + jnp.arange(7)
