@@ -93,8 +93,10 @@ class State:
     placed: jax.Array  # (N,) bool, objects put down without the snap (settled at the end)
     steps: jax.Array  # () int32
     done: jax.Array  # () bool
-    # the observation of this qpos and pose (reset and step render it; step reuses its
-    # kinematics), so a state whose qpos is replaced by hand is observed again before a step
+    success: jax.Array  # () bool, whether the last action succeeded (True after a reset)
+    # the observation of this qpos and pose (reset and step render it, or `observed`; step
+    # reuses its kinematics), so a state whose qpos is replaced by hand is observed again
+    # before a step; {} for a state made with observe_now=False
     obs: dict
 
 
@@ -154,8 +156,16 @@ def agent_view(obs: dict) -> dict:
     return {k: v for k, v in obs.items() if not k.startswith("_")}
 
 
-def reset(cfg: EnvConfig, task: Task, stage) -> State:
-    """The start of a stage: walkthrough = goal configuration, unshuffle = shuffled one."""
+def observed(cfg: EnvConfig, state: State) -> State:
+    """`state` with its observation rendered (of its qpos, pose and last action's success)."""
+    return state.replace(obs=_observe(cfg, state, state.success))
+
+
+def reset(cfg: EnvConfig, task: Task, stage, observe_now: bool = True) -> State:
+    """The start of a stage: walkthrough = goal configuration, unshuffle = shuffled one.
+
+    `observe_now` (static): False leaves `obs` empty for a loop that calls `observed` at the
+    top of its body (one render in its program instead of one here and one in `step`)."""
     lay = _static(cfg.family)["lay"]
     stage = jnp.asarray(stage, jnp.int32)
     qpos = jnp.where(stage == WALKTHROUGH, task.goal_qpos, task.start_qpos)
@@ -163,8 +173,8 @@ def reset(cfg: EnvConfig, task: Task, stage) -> State:
               heading=task.agent_start[2].astype(jnp.int32), pitch=jnp.int32(0), stage=stage,
               held=jnp.int32(-1), held_quat=jnp.array([1.0, 0, 0, 0], jnp.float32),
               placed=jnp.zeros(lay.cap.objects, bool), steps=jnp.int32(0),
-              done=jnp.bool_(False), obs={})
-    return s.replace(obs=_observe(cfg, s, True))
+              done=jnp.bool_(False), success=jnp.bool_(True), obs={})
+    return observed(cfg, s) if observe_now else s
 
 
 def _blocked(cfg: EnvConfig, state: State, xy, kinematics=None) -> jax.Array:
@@ -303,12 +313,14 @@ def _interact(cfg: EnvConfig, state: State, action, point, interact, xpos, xmat)
     return qpos, held, held_quat, placed, pick_ok | drop_ok | open_ok
 
 
-def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True) -> State:
+def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True,
+         observe_now: bool = True) -> State:
     """Applies one action (int id, (3,) world point) to one room.
 
     `interactions` (static): False for a stage whose agent only navigates (the walkthrough,
     the unshuffle's retrace): PICKUP, DROP and OPEN_CLOSE then fail as they do outside the
-    unshuffle stage, and the step's program has no visibility or drop ray casts."""
+    unshuffle stage, and the step's program has no visibility or drop ray casts.
+    `observe_now` (static): False returns the state unobserved (`obs` empty; see `reset`)."""
     f = state.task.fields
     action = jnp.asarray(action, jnp.int32)
     point = jnp.asarray(point, jnp.float32)
@@ -349,8 +361,8 @@ def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True)
     new = state.replace(qpos=qpos, xy=xy, heading=heading, pitch=pitch, held=held,
                         held_quat=held_quat, placed=placed,
                         steps=state.steps + active.astype(jnp.int32),
-                        done=state.done | done_now)
-    return new.replace(obs=_observe(cfg, new, success))
+                        done=state.done | done_now, success=success)
+    return observed(cfg, new) if observe_now else new.replace(obs={})
 
 
 def tasks_from_dataset(arrays: dict, rows) -> Task:

@@ -189,6 +189,7 @@ def _walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, keep: st
 
     def body(carry, _):
         ws, ag, close, floor = carry
+        ws = E.observed(ecfg, ws)  # the one render of the body (reset and step leave it)
         obs = ws.obs
         close, floor = _walkthrough_truth(close, floor, obs, cfg)
         ag, a = walk_fn(ag, E.agent_view(obs), xparams, xcfg)
@@ -196,9 +197,11 @@ def _walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, keep: st
         if keep == "record":
             rec = rec + ({"observation_distance": ag.map.observation_distance,
                           "obstacle": ag.map.obstacle, "action": a, "done": ws.done},)
-        return (E.step(ecfg, ws, a, zero3, interactions=False), ag, close, floor), rec
+        return (E.step(ecfg, ws, a, zero3, interactions=False, observe_now=False), ag, close,
+                floor), rec
 
-    init = (E.reset(ecfg, task, E.WALKTHROUGH), exploration.init_agent_state(xcfg, key),
+    init = (E.reset(ecfg, task, E.WALKTHROUGH, observe_now=False),
+            exploration.init_agent_state(xcfg, key),
             jnp.full(cfg.layout().cap.objects, jnp.inf),
             jnp.zeros(task.fields["reachable"].shape, bool))
     init = per_room(init, key)
@@ -220,6 +223,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
 
     def unsh_body(carry, _):
         us, ag, cloud = carry
+        us = E.observed(ecfg, us)
         obs = us.obs
         ag, a = retrace.retrace_step(ag, E.agent_view(obs), xcfg)
         k = ag.align[jnp.maximum(ag.u - 1, 0)]
@@ -235,9 +239,10 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
             rec = {"aligned": k >= 0, "frame": k, "pose": obs["pose"], "rgb": obs["rgb"],
                    "moved_count": cloud.moved.count, "protruding_count": cloud.protruding.count,
                    "done": us.done}
-        return (E.step(ecfg, us, a, zero3, interactions=False), ag, cloud), rec
+        return (E.step(ecfg, us, a, zero3, interactions=False, observe_now=False), ag,
+                cloud), rec
 
-    us = E.reset(ecfg, task, E.UNSHUFFLE)
+    us = E.reset(ecfg, task, E.UNSHUFFLE, observe_now=False)
     start_state = E.final_metric_states(ecfg, us)
     ag = retrace.start_retrace(ag, xcfg)
     cloud = changes.empty_diff_cloud(dcfg)
@@ -284,12 +289,13 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
 
     def rearr_body(carry, _):
         us, ag, ex = carry
+        us = E.observed(ecfg, us)
         ag, ex, a, pt = executor.exec_step(ag, ex, E.agent_view(us.obs), nav_budget, xcfg)
         rec = None
         if record:
             rec = {"pose": us.obs["pose"], "rgb": us.obs["rgb"], "action": a, "held": us.held,
                    "goal": ex.goal, "done": us.done}
-        return (E.step(ecfg, us, a, pt), ag, ex), rec
+        return (E.step(ecfg, us, a, pt, observe_now=False), ag, ex), rec
 
     (us, ag, ex), rearr_rec = jax.lax.scan(rearr_body, per_room((us, ag, ex), key), None,
                                            length=cfg.rearrange_steps)
