@@ -1,7 +1,8 @@
 """`cavr bench ...`: benchmarks that print and write JSON (never tests).
 
 `cavr bench episode|sweep ...` time the compiled episode and sweep programs per device count
-(`eval.bench_episode`).
+(`eval.bench_episode`); `cavr bench compile ...` times the episode program's trace, lowering
+and compile apart and counts its equations by source function (`eval.bench_compile`).
 
 `cavr bench render --batch B --resolution R [--json PATH]` renders the `roomr` template (a
 generated scene, rooms differing in configuration and camera pose) with the fused fast path
@@ -67,11 +68,15 @@ def main(argv) -> int:
     t.add_argument("--reps", type=int, default=5)
     t.add_argument("--skip-ref", action="store_true")
     t.add_argument("--json", default=None, help="also write the record here")
-    from eval import bench_episode
+    from eval import bench_compile, bench_episode
     bench_episode.add_parsers(sub)
+    bench_compile.add_parser(sub)
     a = p.parse_args(argv)
     if a.what in ("episode", "sweep"):
         bench_episode.run(a)
+        return 0
+    if a.what == "compile":
+        bench_compile.run(a)
         return 0
     if a.batch <= 0 or a.resolution <= 0:
         from eval.errors import UsageError

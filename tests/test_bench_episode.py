@@ -54,3 +54,26 @@ def test_bench_episode_refuses_bad_device_counts(env4):
     assert "--devices 8 exceeds the 4 local cpu devices." in r.stderr
     r = _bench(env4, "--devices", "4", "--batch", "6")
     assert r.returncode == 2 and "must be a multiple of the 4" in r.stderr
+
+
+def test_bench_compile_splits_the_compile_and_counts_equations(tmp_path, capsys):
+    from eval import bench
+    from eval.cli import main
+
+    out = tmp_path / "c.json"
+    assert bench.main(["compile", "--batch", "4", "--top", "5", *TINY_SETS,
+                       "--json", str(out)]) == 0
+    rec = json.loads(out.read_text())
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == rec
+    for k in ("trace_s", "lower_s", "compile_s"):
+        assert rec[k] > 0
+    assert abs(rec["total_s"] - rec["trace_s"] - rec["lower_s"] - rec["compile_s"]) < 1e-6
+    assert rec["stablehlo_lines"] > 1000 and rec["jaxpr_equations"] > 1000
+    top = rec["top_functions"]
+    assert len(top) == 5 and [t["equations"] for t in top] == sorted(
+        (t["equations"] for t in top), reverse=True)
+    assert sum(t["share"] for t in top) <= 1.0
+    # settling physics is one of the program's largest pieces
+    assert any(t["file"] == "envs/physics.py" for t in top)
+    assert main(["bench", "compile", "--top", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "cavr bench: --top must be positive, got 0."

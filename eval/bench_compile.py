@@ -1,0 +1,105 @@
+"""`cavr bench compile`: where the episode program's compile time goes.
+
+Times the three stages of `jax.jit` apart on the program `cavr eval` runs (the same
+configuration, dataset rows and encoder): tracing to a jaxpr, lowering to StableHLO, and
+XLA's compile. It also counts the program's jaxpr equations by the source function that
+made them (nested scans and conds included), the measure that guided the cuts listed in
+the README's performance section. With the compile cache on (the default), a program
+compiled before on this machine loads from disk; `CAVR_JIT_CACHE=0` measures a cold compile.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import time
+
+import jax
+
+from eval.bench_episode import _common, _setup
+
+HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("compile", help="trace / lower / compile seconds of the episode program "
+                       "and its size by source function")
+    _common(p)
+    p.add_argument("--top", type=int, default=15, help="source functions listed (default 15)")
+
+
+def _where(eqn) -> tuple[str, str]:
+    """(file relative to the project or 'library:...', function) that made `eqn`."""
+    from jax._src import source_info_util
+
+    frame = source_info_util.user_frame(eqn.source_info.traceback)
+    if frame is None:
+        return "(made by JAX's transformations)", ""
+    name = frame.file_name
+    if name.startswith(HERE + os.sep):
+        name = os.path.relpath(name, HERE)
+    elif "site-packages" in name:
+        name = "library:" + name.split("site-packages" + os.sep)[-1]
+    return name, frame.function_name
+
+
+def equations_by_function(closed_jaxpr) -> collections.Counter:
+    """Counter of (file, function) -> jaxpr equations, sub-jaxprs included."""
+    from jax.extend import core as jcore
+
+    counts: collections.Counter = collections.Counter()
+    stack = [closed_jaxpr.jaxpr]
+    while stack:
+        jaxpr = stack.pop()
+        for eqn in jaxpr.eqns:
+            counts[_where(eqn)] += 1
+            for p in eqn.params.values():
+                for sub in p if isinstance(p, (tuple, list)) else (p,):
+                    if isinstance(sub, jcore.ClosedJaxpr):
+                        stack.append(sub.jaxpr)
+                    elif isinstance(sub, jcore.Jaxpr):
+                        stack.append(sub)
+    return counts
+
+
+def bench_compile(a) -> dict:
+    from eval import episode as EP
+
+    a.episodes = a.batch  # one batch: the program's shape
+    cfg, params, params_over, enc, host = _setup(a)
+    _, tasks, keys = host[0]
+    prog = EP.episode_program(cfg)
+    t0 = time.perf_counter()
+    traced = prog.trace(params, tasks, enc, keys)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    lowered.compile()
+    t3 = time.perf_counter()
+    counts = equations_by_function(traced.jaxpr)
+    total = sum(counts.values())
+    dev = jax.devices()[0]
+    return {"bench": "compile", "device": f"{dev.platform}:{dev.device_kind}",
+            "jax": jax.__version__, "batch": a.batch, "agent": a.agent, "preset": a.preset,
+            "params": params_over, "resolution": cfg.resolution,
+            "compile_cache": bool(jax.config.jax_compilation_cache_dir),
+            "trace_s": t1 - t0, "lower_s": t2 - t1, "compile_s": t3 - t2,
+            "total_s": t3 - t0, "jaxpr_equations": total,
+            "stablehlo_lines": lowered.as_text().count("\n"),
+            "top_functions": [{"file": f, "function": fn, "equations": n,
+                               "share": n / total}
+                              for (f, fn), n in counts.most_common(a.top)]}
+
+
+def run(a) -> dict:
+    from eval.errors import UsageError
+    from eval.files import write_json_atomic
+
+    if a.top <= 0:
+        raise UsageError(f"--top must be positive, got {a.top}.")
+    rec = bench_compile(a)
+    print(json.dumps(rec))
+    if a.json:
+        write_json_atomic(a.json, rec)
+    return rec
