@@ -143,8 +143,7 @@ def _observe(cfg: EnvConfig, state: State, success) -> dict:
         table = observe.room_table(cfg.family, f, cfg.render_capacity)
         frame = observe.render(xpos, xmat, table, pose, cfg.camera, chunk=cfg.render_chunk)
     return {"rgb": frame["rgb"], "depth": frame["depth"],
-            "pose": pose_of(state.xy, state.heading, state.pitch),
-            "action_success": jnp.asarray(success, bool), "holding": state.held >= 0,
+            "pose": pose, "action_success": jnp.asarray(success, bool), "holding": state.held >= 0,
             "_geom_id": frame["geom_id"],
             # the kinematics of this observation's configuration: the next step's collision
             # and interaction tests start from the same qpos, so they reuse it
@@ -321,18 +320,16 @@ def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True,
     the unshuffle's retrace): PICKUP, DROP and OPEN_CLOSE then fail as they do outside the
     unshuffle stage, and the step's program has no visibility or drop ray casts.
     `observe_now` (static): False returns the state unobserved (`obs` empty; see `reset`)."""
-    f = state.task.fields
     action = jnp.asarray(action, jnp.int32)
     point = jnp.asarray(point, jnp.float32)
     active = ~state.done
     interact = active & (state.stage == UNSHUFFLE)
     yaw = state.heading * (jnp.pi / 2)
-    # the kinematics of state.qpos (collision and interactions): the observation's, when the
-    # state was observed (reset, step), else computed
-    if "_geom_xpos" in state.obs:
-        xpos, xmat = state.obs["_geom_xpos"], state.obs["_geom_xmat"]
-    else:
-        xpos, xmat = _kinematics(cfg, f, state.qpos)
+    if not state.obs:
+        raise ValueError("env.step needs an observed state; a state made with "
+                         "observe_now=False gets its observation from env.observed(cfg, state).")
+    # the kinematics of state.qpos (collision and interactions), from its observation
+    xpos, xmat = state.obs["_geom_xpos"], state.obs["_geom_xmat"]
 
     # Navigation.
     ahead = state.xy + STEP * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
