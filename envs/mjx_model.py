@@ -102,8 +102,9 @@ def kinematics(mx: mjx.Model, fields: dict, qpos: jax.Array):
     joint), so this is `mjx.kinematics`' arithmetic with the same `mjx` math functions, for
     every body at once and only for what the renderer and the env read (body and geom
     poses), without the tree walk, anchors, axes, inertial frames or sites (642 jaxpr
-    equations for `roomr` instead of 1,480; bit-equal there on the CPU). Any other template takes `mjx.kinematics` (`mjx_kinematics`); tests
-    compare the two and MuJoCo's C `mj_kinematics`.
+    equations for `roomr` instead of 1,480; bit-equal there on the CPU). Any other template
+    takes `mjx.kinematics` (`mjx_kinematics`); tests compare the two and MuJoCo's C
+    `mj_kinematics`.
     """
     lay = _joint_layout(mx)
     if lay is None:

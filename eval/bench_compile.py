@@ -17,7 +17,7 @@ import time
 
 import jax
 
-from eval.bench_episode import _common, _setup
+from eval.bench_episode import _setup
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -25,8 +25,16 @@ HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def add_parser(sub) -> None:
     p = sub.add_parser("compile", help="trace / lower / compile seconds of the episode program "
                        "and its size by source function")
-    _common(p)
+    p.add_argument("--batch", type=int, default=32, help="rooms per program call (32)")
+    p.add_argument("--preset", default="quick", choices=("quick", "full"))
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, oracle")
+    p.add_argument("--split", default="test")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    p.add_argument("--encoder", default=None, help="encoder checkpoint (default: shipped)")
     p.add_argument("--top", type=int, default=15, help="source functions listed (default 15)")
+    p.add_argument("--json", default=None, help="also write the record here")
 
 
 def _where(eqn) -> tuple[str, str]:
@@ -66,7 +74,7 @@ def equations_by_function(closed_jaxpr) -> collections.Counter:
 def bench_compile(a) -> dict:
     from eval import episode as EP
 
-    a.episodes = a.batch  # one batch: the program's shape
+    a.episodes, a.reps = a.batch, 1  # _setup's inputs: one batch, the program's shape
     cfg, params, params_over, enc, host = _setup(a)
     _, tasks, keys = host[0]
     prog = EP.episode_program(cfg)
@@ -96,8 +104,8 @@ def run(a) -> dict:
     from eval.errors import UsageError
     from eval.files import write_json_atomic
 
-    if a.top <= 0:
-        raise UsageError(f"--top must be positive, got {a.top}.")
+    if a.top <= 0 or a.batch <= 0:
+        raise UsageError(f"--batch and --top must be positive, got {a.batch} and {a.top}.")
     rec = bench_compile(a)
     print(json.dumps(rec))
     if a.json:

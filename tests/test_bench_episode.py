@@ -76,4 +76,5 @@ def test_bench_compile_splits_the_compile_and_counts_equations(tmp_path, capsys)
     # settling physics is one of the program's largest pieces
     assert any(t["file"] == "envs/physics.py" for t in top)
     assert main(["bench", "compile", "--top", "0"]) == 2
-    assert capsys.readouterr().err.strip() == "cavr bench: --top must be positive, got 0."
+    assert capsys.readouterr().err.strip() == ("cavr bench: --batch and --top must be "
+                                               "positive, got 32 and 0.")
