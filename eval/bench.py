@@ -67,6 +67,10 @@ def main(argv) -> int:
     t.add_argument("--resolution", type=int, default=64)
     t.add_argument("--reps", type=int, default=5)
     t.add_argument("--skip-ref", action="store_true")
+    t.add_argument("--parts", action="store_true",
+                   help="also time the step's parts apart: the observation's render alone "
+                        "(each frame search), the step without its render, and the "
+                        "navigation-only step without its render")
     t.add_argument("--json", default=None, help="also write the record here")
     from eval import bench_compile, bench_episode
     bench_episode.add_parsers(sub)
@@ -83,7 +87,7 @@ def main(argv) -> int:
         raise UsageError(f"--batch and --resolution must be positive, got {a.batch} and "
                          f"{a.resolution}.")
     if a.what == "step":
-        rec = bench_step(a.batch, a.resolution, a.reps, a.skip_ref)
+        rec = bench_step(a.batch, a.resolution, a.reps, a.skip_ref, a.parts)
     else:
         try:
             chunks = tuple(bench_render._chunk(c.strip()) for c in a.chunks.split(","))
@@ -106,7 +110,8 @@ def main(argv) -> int:
     return 0
 
 
-def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool) -> dict:
+def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool,
+               parts: bool = False) -> dict:
     """Room-steps/s of the env step (render included), fast path and reference."""
     import jax
     import jax.numpy as jnp
@@ -145,6 +150,43 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool) -> dict:
         rec[name] = {"room_steps_per_s": batch / med, "median_s": med, "first_s": first}
     if "ref" in rec:
         rec["ratio"] = rec["fast"]["room_steps_per_s"] / rec["ref"]["room_steps_per_s"]
+    if parts:
+        rec["parts"] = _step_parts(tasks, acts, pts, cap, resolution, reps,
+                                   {k: v for k, v in variants.items() if k != "ref"})
     stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
     rec["peak_bytes"] = None if not stats else stats.get("peak_bytes_in_use")
     return rec
+
+
+def _step_parts(tasks, acts, pts, cap, resolution: int, reps: int, variants: dict) -> dict:
+    """Median seconds of the step's parts for a batch: `render` (the observation alone,
+    `env.observed`, per variant's frame search), `no_render` (the step with
+    `observe_now=False`: navigation, interactions with their visibility and drop rays,
+    bookkeeping) and `nav_no_render` (the same with `interactions=False`)."""
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+
+    from envs import env as E
+    from envs.camera import CameraConfig
+
+    out = {}
+    base = None
+    for extra in variants.values():
+        if "ray_chunk" in extra:  # the same frame search as "fast"
+            continue
+        cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer="fast",
+                          render_capacity=cap, **extra)
+        s = jax.jit(jax.vmap(functools.partial(E.reset, cfg)))(
+            tasks, jnp.full_like(acts, E.UNSHUFFLE))
+        render = jax.jit(jax.vmap(functools.partial(E.observed, cfg)))
+        kernel = {1: "scan"}.get(cfg.render_chunk, cfg.render_chunk)
+        out[f"render_{kernel}_s".replace("-", "_")] = bench_render._time(render, (s,), reps)[1]
+        if base is None:
+            base = cfg, s
+    cfg, s = base  # the default step (scan frame search, broadcast visibility rays)
+    for name, kw in (("no_render", {}), ("nav_no_render", {"interactions": False})):
+        fn = jax.jit(jax.vmap(functools.partial(E.step, cfg, observe_now=False, **kw)))
+        out[f"{name}_s"] = bench_render._time(fn, (s, acts, pts), reps)[1]
+    return out

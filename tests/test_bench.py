@@ -23,11 +23,15 @@ def test_bench_render_and_step_write_json(tmp_path):
     assert set(rec["phases"]) == {"search", "render"} and rec["chunk"] == 4
     assert rec["phases"]["render"]["flops"] > rec["phases"]["search"]["flops"] > 0
     assert abs(rec["share"]["search"] + rec["share"]["shading"] - 1.0) < 1e-9
-    rec = _bench(tmp_path, "step", "--batch", "2", "--resolution", "8", "--reps", "1")
+    rec = _bench(tmp_path, "step", "--batch", "2", "--resolution", "8", "--reps", "1",
+                 "--parts")
     assert rec["fast"]["room_steps_per_s"] > 0 and rec["ref"]["room_steps_per_s"] > 0
     assert rec["fast_scan_rays"]["room_steps_per_s"] > 0
     assert rec["fast_pallas"]["room_steps_per_s"] > 0
     assert rec["fast_pallas_shade"]["room_steps_per_s"] > 0
+    assert set(rec["parts"]) == {"render_scan_s", "render_pallas_s", "render_pallas_shade_s",
+                                 "no_render_s", "nav_no_render_s"}
+    assert all(v > 0 for v in rec["parts"].values())
 
 
 def test_bench_bad_input(tmp_path):
