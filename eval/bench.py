@@ -68,8 +68,8 @@ def main(argv) -> int:
     t.add_argument("--reps", type=int, default=5)
     t.add_argument("--skip-ref", action="store_true")
     t.add_argument("--parts", action="store_true",
-                   help="also time the step's parts apart: the observation's render alone "
-                        "(each frame search), the step without its render, and the "
+                   help="also time the default step's parts apart: the observation's "
+                        "render alone, the step without its render, and the "
                         "navigation-only step without its render")
     t.add_argument("--json", default=None, help="also write the record here")
     from eval import bench_compile, bench_episode
@@ -151,18 +151,18 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool,
     if "ref" in rec:
         rec["ratio"] = rec["fast"]["room_steps_per_s"] / rec["ref"]["room_steps_per_s"]
     if parts:
-        rec["parts"] = _step_parts(tasks, acts, pts, cap, resolution, reps,
-                                   {k: v for k, v in variants.items() if k != "ref"})
+        rec["parts"] = _step_parts(tasks, acts, pts, cap, resolution, reps)
     stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
     rec["peak_bytes"] = None if not stats else stats.get("peak_bytes_in_use")
     return rec
 
 
-def _step_parts(tasks, acts, pts, cap, resolution: int, reps: int, variants: dict) -> dict:
-    """Median seconds of the step's parts for a batch: `render` (the observation alone,
-    `env.observed`, per variant's frame search), `no_render` (the step with
-    `observe_now=False`: navigation, interactions with their visibility and drop rays,
-    bookkeeping) and `nav_no_render` (the same with `interactions=False`)."""
+def _step_parts(tasks, acts, pts, cap, resolution: int, reps: int) -> dict:
+    """Median seconds of the default step's parts for a batch: `render_s` (the observation
+    alone, `env.observed`: kinematics and the scan frame search; `cavr bench render` times
+    the other frame searches), `no_render_s` (the step with `observe_now=False`: navigation,
+    interactions with their visibility and drop rays, bookkeeping) and `nav_no_render_s`
+    (the same with `interactions=False`)."""
     import functools
 
     import jax
@@ -171,21 +171,12 @@ def _step_parts(tasks, acts, pts, cap, resolution: int, reps: int, variants: dic
     from envs import env as E
     from envs.camera import CameraConfig
 
-    out = {}
-    base = None
-    for extra in variants.values():
-        if "ray_chunk" in extra:  # the same frame search as "fast"
-            continue
-        cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer="fast",
-                          render_capacity=cap, **extra)
-        s = jax.jit(jax.vmap(functools.partial(E.reset, cfg)))(
-            tasks, jnp.full_like(acts, E.UNSHUFFLE))
-        render = jax.jit(jax.vmap(functools.partial(E.observed, cfg)))
-        kernel = {1: "scan"}.get(cfg.render_chunk, cfg.render_chunk)
-        out[f"render_{kernel}_s".replace("-", "_")] = bench_render._time(render, (s,), reps)[1]
-        if base is None:
-            base = cfg, s
-    cfg, s = base  # the default step (scan frame search, broadcast visibility rays)
+    cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer="fast",
+                      render_capacity=cap)
+    s = jax.jit(jax.vmap(functools.partial(E.reset, cfg)))(
+        tasks, jnp.full_like(acts, E.UNSHUFFLE))
+    render = jax.jit(jax.vmap(functools.partial(E.observed, cfg)))
+    out = {"render_s": bench_render._time(render, (s,), reps)[1]}
     for name, kw in (("no_render", {}), ("nav_no_render", {"interactions": False})):
         fn = jax.jit(jax.vmap(functools.partial(E.step, cfg, observe_now=False, **kw)))
         out[f"{name}_s"] = bench_render._time(fn, (s, acts, pts), reps)[1]

@@ -29,8 +29,7 @@ def test_bench_render_and_step_write_json(tmp_path):
     assert rec["fast_scan_rays"]["room_steps_per_s"] > 0
     assert rec["fast_pallas"]["room_steps_per_s"] > 0
     assert rec["fast_pallas_shade"]["room_steps_per_s"] > 0
-    assert set(rec["parts"]) == {"render_scan_s", "render_pallas_s", "render_pallas_shade_s",
-                                 "no_render_s", "nav_no_render_s"}
+    assert set(rec["parts"]) == {"render_s", "no_render_s", "nav_no_render_s"}
     assert all(v > 0 for v in rec["parts"].values())
 
 
