@@ -146,38 +146,34 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool,
                           render_capacity=cap if renderer == "fast" else None, **extra)
         reset, step = E.batched(cfg)
         s = reset(tasks, jnp.ones(batch, jnp.int32))
+        if name == "fast":
+            default = cfg, s  # the default step, for --parts
         first, med = bench_render._time(step, (s, acts, pts), reps)
         rec[name] = {"room_steps_per_s": batch / med, "median_s": med, "first_s": first}
     if "ref" in rec:
         rec["ratio"] = rec["fast"]["room_steps_per_s"] / rec["ref"]["room_steps_per_s"]
     if parts:
-        rec["parts"] = _step_parts(tasks, acts, pts, cap, resolution, reps)
+        rec["parts"] = _step_parts(*default, acts, pts, reps)
     stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
     rec["peak_bytes"] = None if not stats else stats.get("peak_bytes_in_use")
     return rec
 
 
-def _step_parts(tasks, acts, pts, cap, resolution: int, reps: int) -> dict:
-    """Median seconds of the default step's parts for a batch: `render_s` (the observation
-    alone, `env.observed`: kinematics and the scan frame search; `cavr bench render` times
-    the other frame searches), `no_render_s` (the step with `observe_now=False`: navigation,
-    interactions with their visibility and drop rays, bookkeeping) and `nav_no_render_s`
-    (the same with `interactions=False`)."""
+def _step_parts(cfg, state, acts, pts, reps: int) -> dict:
+    """Median seconds of the parts of the step `cfg` for the batch `state` (observed):
+    `render_s` (the observation alone, `env.observed`: kinematics and the frame search;
+    `cavr bench render` times the other frame searches), `no_render_s` (the step with
+    `observe_now=False`: navigation, interactions with their visibility and drop rays,
+    bookkeeping) and `nav_no_render_s` (the same with `interactions=False`)."""
     import functools
 
     import jax
-    import jax.numpy as jnp
 
     from envs import env as E
-    from envs.camera import CameraConfig
 
-    cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer="fast",
-                      render_capacity=cap)
-    s = jax.jit(jax.vmap(functools.partial(E.reset, cfg)))(
-        tasks, jnp.full_like(acts, E.UNSHUFFLE))
     render = jax.jit(jax.vmap(functools.partial(E.observed, cfg)))
-    out = {"render_s": bench_render._time(render, (s,), reps)[1]}
+    out = {"render_s": bench_render._time(render, (state,), reps)[1]}
     for name, kw in (("no_render", {}), ("nav_no_render", {"interactions": False})):
         fn = jax.jit(jax.vmap(functools.partial(E.step, cfg, observe_now=False, **kw)))
-        out[f"{name}_s"] = bench_render._time(fn, (s, acts, pts), reps)[1]
+        out[f"{name}_s"] = bench_render._time(fn, (state, acts, pts), reps)[1]
     return out

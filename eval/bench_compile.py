@@ -17,7 +17,7 @@ import time
 
 import jax
 
-from eval.bench_episode import _setup
+from eval.bench_episode import _setup, add_program_options
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -25,14 +25,7 @@ HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def add_parser(sub) -> None:
     p = sub.add_parser("compile", help="trace / lower / compile seconds of the episode program "
                        "and its size by source function")
-    p.add_argument("--batch", type=int, default=32, help="rooms per program call (32)")
-    p.add_argument("--preset", default="quick", choices=("quick", "full"))
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, oracle")
-    p.add_argument("--split", default="test")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--data", default=None, help="read this dataset folder instead of generating")
-    p.add_argument("--encoder", default=None, help="encoder checkpoint (default: shipped)")
+    add_program_options(p)
     p.add_argument("--top", type=int, default=15, help="source functions listed (default 15)")
     p.add_argument("--json", default=None, help="also write the record here")
 

@@ -51,11 +51,9 @@ def add_parsers(sub) -> None:
                    help="skip the reference (the episode program once per value)")
 
 
-def _common(p) -> None:
-    p.add_argument("--episodes", type=int, default=64, help="episodes per repetition (64)")
+def add_program_options(p) -> None:
+    """The episode program's options (`_setup` reads them): shared with `cavr bench compile`."""
     p.add_argument("--batch", type=int, default=32, help="rooms per program call (32)")
-    p.add_argument("--devices", default=None, help="comma-separated device counts (default: "
-                   "1, 2, 4, ... up to the local device count)")
     p.add_argument("--preset", default="quick", choices=("quick", "full"))
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, oracle")
@@ -63,6 +61,13 @@ def _common(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", default=None, help="read this dataset folder instead of generating")
     p.add_argument("--encoder", default=None, help="encoder checkpoint (default: shipped)")
+
+
+def _common(p) -> None:
+    p.add_argument("--episodes", type=int, default=64, help="episodes per repetition (64)")
+    add_program_options(p)
+    p.add_argument("--devices", default=None, help="comma-separated device counts (default: "
+                   "1, 2, 4, ... up to the local device count)")
     p.add_argument("--partition", default="auto", choices=("auto", "shard_map"),
                    help="auto: jit with sharded inputs, as cavr eval runs it (default); "
                    "shard_map: each device runs its rooms alone (eval.sharding.per_device)")
