@@ -136,17 +136,23 @@ def enable_compile_cache() -> None:
     """JAX's persistent compilation cache under ``$CAVR_CACHE/jax``: a program compiled once
     on this machine (same shapes, config and JAX version) loads in seconds the next time.
     ``CAVR_JIT_CACHE=0`` turns it off; JAX's own ``JAX_COMPILATION_CACHE_DIR`` and
-    ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``, where set, are left alone."""
+    ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``, where set, are left alone. Before JAX is
+    imported this only sets those two variables (JAX reads them when it is imported), so
+    commands that never compile (``--help``, ``merge``) do not pay for importing JAX."""
     if os.environ.get("CAVR_JIT_CACHE", "1") == "0":
         return
-    import jax
+    from eval.files import cache_dir
 
-    from eval.datasets import cache_dir
-
-    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        jax.config.update("jax_compilation_cache_dir", os.path.join(cache_dir(), "jax"))
-    if not os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    settings = {"JAX_COMPILATION_CACHE_DIR": os.path.join(cache_dir(), "jax"),
+                "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1.0"}
+    jax = sys.modules.get("jax")
+    for name, value in settings.items():
+        if os.environ.get(name):
+            continue
+        if jax is None:
+            os.environ[name] = value
+        else:
+            jax.config.update(name.lower(), float(value) if name.endswith("SECS") else value)
 
 
 def main(argv=None) -> int:

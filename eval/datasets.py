@@ -7,10 +7,7 @@ import os
 from tqdm import tqdm
 
 from envs import dataset as ds
-
-
-def cache_dir() -> str:
-    return os.environ.get("CAVR_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "cavr"))
+from eval.files import cache_dir
 
 
 def check_writable(folder: str) -> None:

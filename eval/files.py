@@ -7,6 +7,12 @@ import os
 import socket
 
 
+def cache_dir() -> str:
+    """Where generated datasets and compiled programs are kept: ``$CAVR_CACHE``, default
+    ``~/.cache/cavr``."""
+    return os.environ.get("CAVR_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "cavr"))
+
+
 def temp_name(path: str) -> str:
     """A temporary name next to `path`, unique per host and process (hosts may share a run
     folder)."""

@@ -101,3 +101,12 @@ def test_compiled_programs_are_cached_on_disk(tmp_path, monkeypatch):
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "here" / "jax")
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+    # before JAX is imported, the cache is set through JAX's own variables and JAX stays
+    # unimported (commands like --help and merge do not pay for it)
+    probe = ("import sys; from eval import cli; cli.enable_compile_cache(); "
+             "assert 'jax' not in sys.modules; import jax; "
+             "print(jax.config.jax_compilation_cache_dir)")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                       env=dict(env, CAVR_CACHE=str(tmp_path / "lazy")))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == str(tmp_path / "lazy" / "jax")
