@@ -106,7 +106,7 @@ def test_compiled_programs_are_cached_on_disk(tmp_path, monkeypatch):
     probe = ("import sys; from eval import cli; cli.enable_compile_cache(); "
              "assert 'jax' not in sys.modules; import jax; "
              "print(jax.config.jax_compilation_cache_dir)")
-    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-c", probe], check=False, capture_output=True, text=True,
                        env=dict(env, CAVR_CACHE=str(tmp_path / "lazy")))
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == str(tmp_path / "lazy" / "jax")
