@@ -57,10 +57,15 @@ def test_bad_input(tmp_path):
                          (["--set", "epsilon_d=far"], "needs a number"),
                          (["--set", "wibble=3"], "Unknown parameter 'wibble'"),
                          (["--episodes", "0"], "positive"),
-                         (["--dataset", "kitchen"], "Unknown dataset")):
+                         (["--dataset", "kitchen"], "Unknown dataset"),
+                         (["--episodes", "2", "--devices", "64"], "--devices must be between"),
+                         (["--episodes", "2", "--batch", "1", "--encoder", str(tmp_path / "no")],
+                          "No encoder checkpoint")):
         r = _eval(*args, "--out", str(tmp_path / "x"))
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and "Traceback" not in r.stderr
+        # nothing claimed: the corrected command may use the same folder
+        assert not (tmp_path / "x" / "config.json").exists(), args
 
 
 def test_foreign_encoder_checkpoint_is_one_sentence(tmp_path):
