@@ -211,7 +211,7 @@ def main(argv=None) -> int:
         summary = merge_runs(a.folders, a.out, a.name)
     except (UsageError, OSError) as err:
         msg = str(err) if isinstance(err, UsageError) else f"{err.strerror}: '{err.filename}'."
-        print(f"merge: {msg}", file=sys.stderr)
+        print(f"cavr merge: {msg}", file=sys.stderr)
         return 2
     print(json.dumps(summary))
     return 0
