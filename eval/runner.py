@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from envs import env as E
 from eval.errors import UsageError
-from eval.files import write_bytes_atomic, write_json_atomic
+from eval.files import remove_stale_temps, write_bytes_atomic, write_json_atomic
 
 
 def claim_run_folder(out: str, config: dict) -> None:
@@ -42,6 +42,8 @@ def claim_run_folder(out: str, config: dict) -> None:
             raise UsageError(f"Run folder '{out}' holds a run with a different config; "
                              "choose another --out.")
     check_writable(out)
+    for folder in (out, os.path.join(out, "partial")):  # left by a run killed mid-write
+        remove_stale_temps(folder)
     write_json_atomic(path, config)
 
 

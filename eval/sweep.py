@@ -20,7 +20,7 @@ from eval import episode as EP
 from eval import evaluate as EV
 from eval import sharding
 from eval.errors import UsageError
-from eval.files import write_json_atomic
+from eval.files import temp_name, write_json_atomic
 from eval.runner import collect_rows, mean_ci, run_batches, write_csv_atomic
 
 SWEEP_METRICS = EV.METRIC_KEYS + ("objects_seen_close", "coverage")
@@ -104,8 +104,8 @@ def plot(param: str, values, summary: list[dict], path: str, title: str) -> None
     axes[0, 0].legend()
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = f"{path}.tmp.png"
-    fig.savefig(tmp, dpi=110)
+    tmp = temp_name(path)
+    fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
     os.replace(tmp, path)
 

@@ -115,3 +115,30 @@ def test_compiled_programs_are_cached_on_disk(tmp_path, monkeypatch):
                        env=dict(env, CAVR_CACHE=str(tmp_path / "lazy")))
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == str(tmp_path / "lazy" / "jax")
+
+
+def test_resume_removes_temporary_files_of_a_killed_writer(tmp_path):
+    """A run killed while it wrote a result leaves `NAME.<host>-<pid>.tmp`; claiming the
+    folder again (the resume) removes this host's ones whose process is gone and keeps the
+    rest (a live writer's, another host's)."""
+    import socket
+
+    from eval.runner import claim_run_folder
+
+    out = tmp_path / "run"
+    (out / "partial").mkdir(parents=True)
+    config = {"command": "eval", "episodes": 2}
+    claim_run_folder(str(out), config)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          check=True, capture_output=True, text=True)
+    dead_pid = int(dead.stdout)  # that process has exited
+    host = socket.gethostname()
+    stale = [out / f"episodes.csv.{host}-{dead_pid}.tmp",
+             out / "partial" / f"batch_00001.json.{host}-{dead_pid}.tmp"]
+    kept = [out / f"metrics.json.{host}-{os.getpid()}.tmp",
+            out / f"episodes.csv.other-host-{dead_pid}.tmp", out / "notes.txt"]
+    for p in stale + kept:
+        p.write_text("half")
+    claim_run_folder(str(out), config)  # the rerun with the same config
+    assert not any(p.exists() for p in stale)
+    assert all(p.exists() for p in kept)
