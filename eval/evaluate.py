@@ -187,6 +187,13 @@ def prepare(args, command: str, extra: dict | None = None):
     check_request(args.dataset, args.split, args.episodes)
     params_over, static_over = parse_sets(args.set)
     cfg = episode_config(args.agent, args.dataset, args.preset, static_over)
+    sharding.batch_mesh(args.batch, args.devices)  # checks --devices and --batch
+    enc_cfg, enc_params = (None, None)
+    if args.agent in ("cavr", "coverage", "category"):
+        enc_cfg, enc_params = load_encoder_params(args.encoder)
+    # the cheap checks above come before a dataset may be generated, and every check before
+    # the folder is claimed: a mistyped option leaves no config.json behind that would
+    # refuse the corrected command as a different run
     arrays, manifest = get_dataset(args.dataset, args.split, args.episodes, args.seed, args.data)
     if manifest["family"] != args.dataset:
         raise UsageError(f"--data '{args.data}' holds a {manifest['family']} dataset, not "
@@ -197,14 +204,8 @@ def prepare(args, command: str, extra: dict | None = None):
               "data": args.data, "batch": args.batch, "encoder": args.encoder,
               "params": params_over, "episode_config": dataclasses.asdict(cfg),
               **(extra or {})}
-    n = args.episodes or manifest["num_episodes"]
-    enc_cfg, enc_params = (None, None)
-    if args.agent in ("cavr", "coverage", "category"):
-        enc_cfg, enc_params = load_encoder_params(args.encoder)
-    sharding.batch_mesh(args.batch, args.devices)  # checks --devices and --batch
-    # every check above comes before the folder is claimed: a mistyped option leaves no
-    # config.json behind that would refuse the corrected command as a different run
     claim_run_folder(args.out, config)
+    n = args.episodes or manifest["num_episodes"]
     if enc_params is None:
         cfg = dataclasses.replace(cfg, use_encoder=False)
     return cfg, make_params(params_over), arrays, n, enc_cfg, enc_params
