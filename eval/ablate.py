@@ -50,9 +50,8 @@ def run(args) -> int:
         raise UsageError("--set match_weights conflicts with the ablation, which runs every "
                          "matching-weight mode.")
     args.agent = "cavr"
-    cfg, params, arrays, n, enc_cfg, enc_params = EV.prepare(
+    cfg, params, arrays, n, enc_cfg, enc_params, mesh = EV.prepare(
         args, "ablate", extra={"exploration": list(EXPLORATION), "matching": EP.MATCH_MODES})
-    mesh = sharding.batch_mesh(args.batch, args.devices)
     pv = (jnp.asarray(WEIGHTS, jnp.int32), params)
     part_dir = os.path.join(args.out, "partial")
     timings = {}

@@ -180,14 +180,15 @@ def program_for(agent: str, cfg: EP.EpisodeConfig):
 def prepare(args, command: str, extra: dict | None = None):
     """Checks the request, claims the run folder and loads data and encoder.
 
-    Returns (cfg, params, arrays, n, enc_cfg, enc_params)."""
+    Returns (cfg, params, arrays, n, enc_cfg, enc_params, mesh); `mesh` is the `rooms` mesh
+    the batches are sharded over (`sharding.batch_mesh`, which checks --devices and --batch)."""
     from envs.dataset import check_request
 
     check_agent(args.agent)
     check_request(args.dataset, args.split, args.episodes)
     params_over, static_over = parse_sets(args.set)
     cfg = episode_config(args.agent, args.dataset, args.preset, static_over)
-    sharding.batch_mesh(args.batch, args.devices)  # checks --devices and --batch
+    mesh = sharding.batch_mesh(args.batch, args.devices)
     enc_cfg, enc_params = (None, None)
     if args.agent in ("cavr", "coverage", "category"):
         enc_cfg, enc_params = load_encoder_params(args.encoder)
@@ -208,7 +209,7 @@ def prepare(args, command: str, extra: dict | None = None):
     n = args.episodes or manifest["num_episodes"]
     if enc_params is None:
         cfg = dataclasses.replace(cfg, use_encoder=False)
-    return cfg, make_params(params_over), arrays, n, enc_cfg, enc_params
+    return cfg, make_params(params_over), arrays, n, enc_cfg, enc_params, mesh
 
 
 def print_table(title: str, metrics: dict) -> None:
@@ -221,9 +222,8 @@ def print_table(title: str, metrics: dict) -> None:
 
 
 def run(args) -> int:
-    cfg, params, arrays, n, enc_cfg, enc_params = prepare(args, "eval")
+    cfg, params, arrays, n, enc_cfg, enc_params, mesh = prepare(args, "eval")
     part_dir = os.path.join(args.out, "partial")
-    mesh = sharding.batch_mesh(args.batch, args.devices)
     program = sharding.on_mesh(program_for(args.agent, cfg), mesh)  # no collectives
     pidx, pcount = multihost.initialize_from_env()
     num_batches = len(batches_of(n, args.batch))

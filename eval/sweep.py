@@ -118,9 +118,8 @@ def run(args) -> int:
     if any(s.split("=", 1)[0] == args.param for s in args.set):
         raise UsageError(f"--set {args.param} conflicts with --param {args.param}; give it in "
                          "--values only.")
-    cfg, params, arrays, n, enc_cfg, enc_params = EV.prepare(
+    cfg, params, arrays, n, enc_cfg, enc_params, mesh = EV.prepare(
         args, "sweep", extra={"param": args.param, "values": values})
-    mesh = sharding.batch_mesh(args.batch, args.devices)
     dtype = jnp.asarray(getattr(params, args.param)).dtype
     pv = (jnp.asarray(values, dtype), params)
     part_dir = os.path.join(args.out, "partial")

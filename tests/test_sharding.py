@@ -77,7 +77,7 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
         from envs import env as E
         args = build_parser().parse_args({list(_eval_cmd(*TINY, "--out", str(tmp_path / "x"))
                                                [3:])!r})
-        cfg, params, arrays, n, _, enc = ev.prepare(args, "eval")
+        cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
         mesh = sharding.rooms_mesh(4)
         inputs = sharding.placer(mesh)((params, E.tasks_from_dataset(arrays, [0, 1, 2, 3]),
                                         enc, episode_keys(0, arrays["episode_id"][:4])))
@@ -183,7 +183,7 @@ def _host_run(out, process_index, process_count, extra=()):
 
     args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8", "--batch",
                                       "2", "--out", str(out), *extra])
-    cfg, params, arrays, n, _, enc = ev.prepare(args, "eval")
+    cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
     ids = multihost.host_batches(len(batches_of(n, args.batch)), process_index, process_count)
     run_batches(ev.program_for("null", cfg), params, arrays, n, args.batch, args.seed, enc,
                 os.path.join(str(out), "partial"), functools.partial(ev.episode_rows, arrays),
@@ -237,7 +237,7 @@ HOST_SCRIPT = textwrap.dedent("""
     from eval.runner import batches_of, run_batches
     args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8",
                                       "--batch", "2", "--out", sys.argv[1]])
-    cfg, params, arrays, n, _, enc = ev.prepare(args, "eval")
+    cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
     part, nb = os.path.join(args.out, "partial"), len(batches_of(n, args.batch))
     run_batches(ev.program_for("null", cfg), params, arrays, n, args.batch, args.seed, enc,
                 part, functools.partial(ev.episode_rows, arrays), desc="host",
