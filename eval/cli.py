@@ -143,16 +143,16 @@ def enable_compile_cache() -> None:
         return
     from eval.files import cache_dir
 
-    settings = {"JAX_COMPILATION_CACHE_DIR": os.path.join(cache_dir(), "jax"),
-                "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1.0"}
+    settings = {"jax_compilation_cache_dir": os.path.join(cache_dir(), "jax"),
+                "jax_persistent_cache_min_compile_time_secs": 1.0}
     jax = sys.modules.get("jax")
     for name, value in settings.items():
-        if os.environ.get(name):
+        if os.environ.get(name.upper()):
             continue
         if jax is None:
-            os.environ[name] = value
+            os.environ[name.upper()] = str(value)
         else:
-            jax.config.update(name.lower(), float(value) if name.endswith("SECS") else value)
+            jax.config.update(name, value)
 
 
 def main(argv=None) -> int:
