@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import sys
 import time
 
@@ -26,6 +25,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from cavr_jax.matching import assign, matching_weights
+from eval.files import write_bytes_atomic
 
 METHODS = {
     "hungarian": {"method": "hungarian"},
@@ -179,10 +179,7 @@ def main(argv: list[str] | None = None) -> int:
             "jax": jax.__version__,
             "records": records,
         }
-        tmp = f"{args.json}.tmp{os.getpid()}"
-        with open(tmp, "w") as f:
-            json.dump(payload, f, indent=1)
-        os.replace(tmp, args.json)
+        write_bytes_atomic(args.json, (json.dumps(payload, indent=1) + "\n").encode())
         print(f"wrote {args.json}")
     return 0
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import statistics
 import time
 
@@ -27,6 +26,7 @@ from envs.camera import CameraConfig
 from envs.raycast_pallas import SPECS, tile_visits
 from envs.render import geom_table_from_model, render_batch, table_axes
 from envs.render_ref import render_ref_batch
+from eval.files import write_bytes_atomic
 
 
 @dataclasses.dataclass
@@ -273,10 +273,7 @@ def main(argv=None) -> dict:
     rec = run(a.batch, a.resolution, a.reps, tuple(a.chunks), seed=a.seed, skip_ref=a.skip_ref)
     print(json.dumps(rec, indent=2))
     if a.json:
-        tmp = f"{a.json}.tmp{os.getpid()}"
-        with open(tmp, "w") as fh:
-            json.dump(rec, fh, indent=2)
-        os.replace(tmp, a.json)
+        write_bytes_atomic(a.json, (json.dumps(rec, indent=2) + "\n").encode())
     return rec
 
 

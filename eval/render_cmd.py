@@ -7,6 +7,7 @@ the RoomR energy of every tracked object).
 
 from __future__ import annotations
 
+import io
 import json
 import os
 
@@ -86,9 +87,9 @@ def run(args) -> int:
     write_bytes_atomic(os.path.join(args.out, "camera.json"), (json.dumps(camera, indent=2) + "\n").encode())
     buf = _npy_bytes(depth)
     write_bytes_atomic(os.path.join(args.out, "depth.npy"), buf)
-    tmp = os.path.join(args.out, ".rgb.png.tmp")
-    Image.fromarray(rgb).save(tmp, format="PNG")
-    os.replace(tmp, os.path.join(args.out, "rgb.png"))
+    png = io.BytesIO()
+    Image.fromarray(rgb).save(png, format="PNG")
+    write_bytes_atomic(os.path.join(args.out, "rgb.png"), png.getvalue())
 
     e = energies(family, f, goal_q, cur_q)
     goal_c = _corners(lay, f, family, goal_q)
