@@ -271,9 +271,10 @@ def main(argv=None) -> dict:
     p.add_argument("--json", type=str, default=None)
     a = p.parse_args(argv)
     rec = run(a.batch, a.resolution, a.reps, tuple(a.chunks), seed=a.seed, skip_ref=a.skip_ref)
-    print(json.dumps(rec, indent=2))
+    text = json.dumps(rec, indent=2)
+    print(text)
     if a.json:
-        write_bytes_atomic(a.json, (json.dumps(rec, indent=2) + "\n").encode())
+        write_bytes_atomic(a.json, (text + "\n").encode())
     return rec
 
 

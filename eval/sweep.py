@@ -10,6 +10,7 @@ The episode program is vmapped over the values and over the rooms of a batch
 from __future__ import annotations
 
 import functools
+import io
 import os
 
 import jax
@@ -20,7 +21,7 @@ from eval import episode as EP
 from eval import evaluate as EV
 from eval import sharding
 from eval.errors import UsageError
-from eval.files import temp_name, write_json_atomic
+from eval.files import write_bytes_atomic, write_json_atomic
 from eval.runner import collect_rows, mean_ci, run_batches, write_csv_atomic
 
 SWEEP_METRICS = EV.METRIC_KEYS + ("objects_seen_close", "coverage")
@@ -104,10 +105,10 @@ def plot(param: str, values, summary: list[dict], path: str, title: str) -> None
     axes[0, 0].legend()
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = temp_name(path)
-    fig.savefig(tmp, dpi=110, format="png")
+    png = io.BytesIO()
+    fig.savefig(png, dpi=110, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
+    write_bytes_atomic(path, png.getvalue())
 
 
 def run(args) -> int:
