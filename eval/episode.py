@@ -212,7 +212,7 @@ def _walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, keep: st
 def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key,
                 record: bool = False):
     """One episode of one room. Returns a dict of metrics and diagnostics (scalars); with
-    `record` (static) also a dict of per-step records for figures (`eval.visualize`)."""
+    `record` (static) also a dict of per-step records for figures (`eval.jobs.visualize`)."""
     ecfg, xcfg, dcfg = cfg.env(), cfg.explore(), cfg.diff()
     zero3 = jnp.zeros(3, jnp.float32)
     lay = cfg.layout()

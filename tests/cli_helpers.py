@@ -10,7 +10,7 @@ TINY = ["--set", "resolution=16", "--set", "walk_steps=30", "--set", "unshuffle_
 
 
 def cli(*args):
-    return subprocess.run([sys.executable, "-m", "eval.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "eval.cli.main", *args], capture_output=True,
                           text=True)
 
 

@@ -7,7 +7,7 @@ import sys
 
 def _bench(tmp_path, *args):
     out = tmp_path / "b.json"
-    r = subprocess.run([sys.executable, "-m", "eval.cli", "bench", *args, "--json", str(out)],
+    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "bench", *args, "--json", str(out)],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     return json.loads(out.read_text())
@@ -34,10 +34,10 @@ def test_bench_render_and_step_write_json(tmp_path):
 
 
 def test_bench_bad_input(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "eval.cli", "bench", "render", "--batch", "0"],
+    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "bench", "render", "--batch", "0"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "must be positive" in r.stderr and "Traceback" not in r.stderr
-    r = subprocess.run([sys.executable, "-m", "eval.cli", "bench", "render", "--chunks", "0,x"],
+    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "bench", "render", "--chunks", "0,x"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--chunks takes positive integers, none, pallas" in r.stderr
     assert "Traceback" not in r.stderr

@@ -24,7 +24,7 @@ def env4(tmp_path_factory):
 
 
 def _bench(env, *args):
-    return subprocess.run([sys.executable, "-m", "eval.cli", "bench", "episode", *args],
+    return subprocess.run([sys.executable, "-m", "eval.cli.main", "bench", "episode", *args],
                           capture_output=True, text=True, env=env)
 
 
@@ -57,8 +57,8 @@ def test_bench_episode_refuses_bad_device_counts(env4):
 
 
 def test_bench_compile_splits_the_compile_and_counts_equations(tmp_path, capsys):
-    from eval import bench
-    from eval.cli import main
+    from eval.bench import main as bench
+    from eval.cli.main import main
 
     out = tmp_path / "c.json"
     assert bench.main(["compile", "--batch", "4", "--top", "5", *TINY_SETS,

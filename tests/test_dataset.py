@@ -10,13 +10,13 @@ import pytest
 
 from envs import dataset as ds
 from envs.stats import dataset_stats
-from eval.roomr_reference import roomr_stats
+from eval.jobs.roomr_reference import roomr_stats
 
 ROOMR = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "roomr")
 
 
 def _cavr(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "eval.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "eval.cli.main", *args], capture_output=True,
                           text=True, env=env)
 
 

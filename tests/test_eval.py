@@ -10,7 +10,7 @@ import numpy as np
 
 
 def _eval(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "eval.cli", "eval", *args],
+    return subprocess.run([sys.executable, "-m", "eval.cli.main", "eval", *args],
                           capture_output=True, text=True, env=env)
 
 
@@ -92,7 +92,7 @@ def test_compiled_programs_are_cached_on_disk(tmp_path, monkeypatch):
         tmp_path / "b" / "episodes.csv").read_text()
     import jax
 
-    from eval.cli import enable_compile_cache
+    from eval.cli.main import enable_compile_cache
 
     before = jax.config.jax_compilation_cache_dir
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
@@ -123,7 +123,7 @@ def test_resume_removes_temporary_files_of_a_killed_writer(tmp_path):
     rest (a live writer's, another host's)."""
     import socket
 
-    from eval.runner import claim_run_folder
+    from eval.jobs.runner import claim_run_folder
 
     out = tmp_path / "run"
     (out / "partial").mkdir(parents=True)

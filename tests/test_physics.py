@@ -46,7 +46,7 @@ def test_mjx_settle_agrees_with_c_and_flags_invalid_states(roomr_small):
 
 
 def test_generator_with_batched_mjx_physics(monkeypatch):
-    from eval.generation_check import lost_objects
+    from eval.jobs.generation_check import lost_objects
 
     monkeypatch.setattr(ds, "MJX_SETTLE_STEPS", 60)  # short settle keeps the test quick
     a, m = ds.generate("roomr", "val", episodes=2, seed=3, workers=1, physics="mjx")

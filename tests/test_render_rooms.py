@@ -84,7 +84,7 @@ def test_render_command_writes_checkable_files(tmp_path, roomr_small):
     data = tmp_path / "data"
     ds.write(data, arrays, manifest)
     out = tmp_path / "view"
-    r = subprocess.run([sys.executable, "-m", "eval.cli", "render", "--data", str(data),
+    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "render", "--data", str(data),
                         "--split", "val", "--episode", "3", "--stage", "unshuffle",
                         "--resolution", "16", "--out", str(out)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
@@ -107,15 +107,15 @@ def test_render_command_writes_checkable_files(tmp_path, roomr_small):
         assert np.asarray(o["goal_corners"]).shape == (8, 3)
         if o["energy"] == 0 and o["pickupable"]:
             np.testing.assert_allclose(o["goal_corners"], o["current_corners"], atol=0.02)
-    bad = subprocess.run([sys.executable, "-m", "eval.cli", "render", "--data", str(data),
+    bad = subprocess.run([sys.executable, "-m", "eval.cli.main", "render", "--data", str(data),
                           "--episode", "999999", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--episode must be between" in bad.stderr
-    bad = subprocess.run([sys.executable, "-m", "eval.cli", "render", "--episode", "0",
+    bad = subprocess.run([sys.executable, "-m", "eval.cli.main", "render", "--episode", "0",
                           "--resolution", "0", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--resolution" in bad.stderr
-    bad = subprocess.run([sys.executable, "-m", "eval.cli", "render", "--episode", "0",
+    bad = subprocess.run([sys.executable, "-m", "eval.cli.main", "render", "--episode", "0",
                           "--stage", "sideways", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "Unknown stage 'sideways'" in bad.stderr

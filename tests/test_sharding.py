@@ -16,7 +16,7 @@ import textwrap
 import pytest
 from cli_helpers import TINY as TINY_STAGES
 
-from eval import multihost
+from eval.scale import multihost
 from eval.errors import UsageError
 
 TINY = ("--episodes", "4", "--batch", "4", *TINY_STAGES)
@@ -35,7 +35,7 @@ def env4(tmp_path_factory):
 
 
 def _eval_cmd(*args):
-    return [sys.executable, "-m", "eval.cli", "eval", *args]
+    return [sys.executable, "-m", "eval.cli.main", "eval", *args]
 
 
 def _eval(env, *args):
@@ -70,10 +70,12 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
     # all-reduces in every vmapped while_loop; see docs/SCALING.md.)
     script = textwrap.dedent(f"""
         import json, numpy as np
-        from eval import evaluate as ev, episode as EP, sharding
-        from eval.bench_episode import collectives
-        from eval.cli import build_parser
-        from eval.runner import episode_keys
+        from eval import episode as EP
+        from eval.jobs import evaluate as ev
+        from eval.scale import sharding
+        from eval.bench.episode import collectives
+        from eval.cli.main import build_parser
+        from eval.jobs.runner import episode_keys
         from envs import env as E
         args = build_parser().parse_args({list(_eval_cmd(*TINY, "--out", str(tmp_path / "x"))
                                                [3:])!r})
@@ -177,9 +179,9 @@ def _host_run(out, process_index, process_count, extra=()):
     """What a host of a multi-host `cavr eval` does: claim the folder, run its batches."""
     import functools
 
-    from eval import evaluate as ev
-    from eval.cli import build_parser
-    from eval.runner import batches_of, run_batches
+    from eval.jobs import evaluate as ev
+    from eval.cli.main import build_parser
+    from eval.jobs.runner import batches_of, run_batches
 
     args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8", "--batch",
                                       "2", "--out", str(out), *extra])
@@ -219,7 +221,7 @@ def test_merge_runs_equals_single_run(tmp_path, env4):
     part.write_text(json.dumps(rec))
     with pytest.raises(UsageError, match="different results"):
         multihost.merge_runs([tmp_path / "h1", tmp_path / "all"], str(tmp_path / "m3"))
-    r = subprocess.run([sys.executable, "-m", "eval.multihost", "merge", "--out",
+    r = subprocess.run([sys.executable, "-m", "eval.scale.multihost", "merge", "--out",
                         str(tmp_path / "m4"), str(tmp_path / "h0"), str(tmp_path / "other")],
                        capture_output=True, text=True, env=env4)
     assert r.returncode == 2 and "different configs" in r.stderr and "Traceback" not in r.stderr
@@ -227,14 +229,15 @@ def test_merge_runs_equals_single_run(tmp_path, env4):
 
 HOST_SCRIPT = textwrap.dedent("""
     import functools, os, sys, time
-    from eval import multihost
+    from eval.scale import multihost
     pidx, pcount = multihost.initialize_from_env()  # before anything touches a backend
-    # eval.files / eval.datasets use fixed temporary and probe names, which race when two
+    # eval.jobs.files / eval.jobs.datasets use fixed temporary and probe names, which race when two
     # hosts claim one folder at the same instant: stagger the claims.
     time.sleep(3 * pidx)
-    from eval import evaluate as ev, sharding
-    from eval.cli import build_parser
-    from eval.runner import batches_of, run_batches
+    from eval.jobs import evaluate as ev
+    from eval.scale import sharding
+    from eval.cli.main import build_parser
+    from eval.jobs.runner import batches_of, run_batches
     args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8",
                                       "--batch", "2", "--out", sys.argv[1]])
     cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")

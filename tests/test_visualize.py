@@ -7,14 +7,14 @@ import sys
 import numpy as np
 from PIL import Image
 
-from eval import visualize as V
+from eval.jobs import visualize as V
 
 TINY = ("--set", "resolution=16", "--set", "walk_steps=30", "--set", "unshuffle_steps=30",
         "--set", "rearrange_steps=60", "--set", "settle_steps=20", "--set", "diff_capacity=512")
 
 
 def _visualize(*args):
-    return subprocess.run([sys.executable, "-m", "eval.cli", "visualize", *args],
+    return subprocess.run([sys.executable, "-m", "eval.cli.main", "visualize", *args],
                           capture_output=True, text=True)
 
 

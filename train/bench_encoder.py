@@ -29,7 +29,7 @@ from cavr_jax.pointnet2 import (
     init_encoder,
     param_count,
 )
-from train.cli_args import Parser, UsageError, int_at_least
+from eval.cli.args import Parser, UsageError, int_at_least
 from train.run_files import write_json
 from train.train_encoder import DEFAULT_BATCH, make_optimizer, make_train_step
 

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from cavr_jax.encoder_io import EncoderCheckpointError, load_encoder, save_encoder
-from train.cli_args import Parser, UsageError, int_at_least
+from eval.cli.args import Parser, UsageError, int_at_least
 from train.pairs import ViewConfig, make_split
 from train.train_encoder import evaluate
 

@@ -37,7 +37,7 @@ import optax
 
 from cavr_jax.encoder_io import ENCODER_SUBDIR, save_encoder
 from cavr_jax.pointnet2 import EncoderConfig, PointNet2Encoder, encode_batch, init_encoder
-from train.cli_args import Parser, UsageError, int_at_least
+from eval.cli.args import Parser, UsageError, int_at_least
 from train.metrics import accuracy_at, best_threshold, roc_auc
 from train.pairs import PairSplit, ViewConfig, load_or_make_pairs, split_sizes
 from train.run_files import (

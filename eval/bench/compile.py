@@ -17,7 +17,7 @@ import time
 
 import jax
 
-from eval.bench_episode import _setup, add_program_options
+from eval.bench.episode import _setup, add_program_options
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -95,7 +95,7 @@ def bench_compile(a) -> dict:
 
 def run(a) -> dict:
     from eval.errors import UsageError
-    from eval.files import write_json_atomic
+    from eval.jobs.files import write_json_atomic
 
     if a.top <= 0 or a.batch <= 0:
         raise UsageError(f"--batch and --top must be positive, got {a.batch} and {a.top}.")

@@ -23,8 +23,8 @@ from envs import template as tp
 from envs.camera import CameraConfig, camera_rotation
 from envs.tasks import energies
 from eval.errors import UsageError
-from eval.files import write_bytes_atomic
-from eval.datasets import check_writable, get_dataset
+from eval.jobs.files import write_bytes_atomic
+from eval.jobs.datasets import check_writable, get_dataset
 
 STAGES = ("walkthrough", "unshuffle")
 

@@ -1,6 +1,6 @@
 """Generates many episodes and counts objects lost through the floor or out of the rooms.
 
-`python -m eval.generation_check --family roomr --episodes 10000 --workers 16 --json out.json`
+`python -m eval.jobs.generation_check --family roomr --episodes 10000 --workers 16 --json out.json`
 draws the episodes from the train split with seeds 0, 1, ... (4000 per seed) and checks every
 object of every goal and start state independently of the generator's own checks.
 """
@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from envs import dataset as ds
-from eval.files import write_json_atomic
+from eval.jobs.files import write_json_atomic
 from envs import template as tp
 
 

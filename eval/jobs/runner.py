@@ -24,12 +24,12 @@ from tqdm import tqdm
 
 from envs import env as E
 from eval.errors import UsageError
-from eval.files import remove_stale_temps, write_bytes_atomic, write_json_atomic
+from eval.jobs.files import remove_stale_temps, write_bytes_atomic, write_json_atomic
 
 
 def claim_run_folder(out: str, config: dict) -> None:
     """Writes `config.json`, or checks that the folder's config is the same (resume)."""
-    from eval.datasets import check_writable
+    from eval.jobs.datasets import check_writable
 
     path = os.path.join(out, "config.json")
     if os.path.exists(path):

@@ -2,7 +2,7 @@
 
 Exploration {closer-aligned-retrace (`cavr`), coverage} x matching weights {uniform, visual,
 geometric, both}. The weight mode is a traced parameter (`match_weights`), so each exploration
-policy is one compiled program vmapped over the four modes (`eval.sweep`). Writes
+policy is one compiled program vmapped over the four modes (`eval.jobs.sweep`). Writes
 `episodes.csv` (one row per exploration, weights and episode), `ablation.csv`, `ablation.md`
 (a Markdown table of means with 95% confidence intervals) and `metrics.json`. Resumable.
 """
@@ -17,12 +17,12 @@ import jax
 import jax.numpy as jnp
 
 from eval import episode as EP
-from eval import evaluate as EV
-from eval import sharding
-from eval import sweep as SW
+from eval.jobs import evaluate as EV
+from eval.scale import sharding
+from eval.jobs import sweep as SW
 from eval.errors import UsageError
-from eval.files import write_bytes_atomic, write_json_atomic
-from eval.runner import collect_rows, run_batches, write_csv_atomic
+from eval.jobs.files import write_bytes_atomic, write_json_atomic
+from eval.jobs.runner import collect_rows, run_batches, write_csv_atomic
 
 EXPLORATION = {"cavr": "closer-aligned-retrace", "coverage": "coverage"}
 WEIGHTS = tuple(range(len(EP.MATCH_MODES)))

@@ -1,6 +1,6 @@
 """Benchmark: fast ray caster (``envs.render``) against vmapped ``mjx.ray`` (``envs.render_ref``).
 
-    python -m eval.bench_render --batch 64 --resolution 64 --json out.json
+    python -m eval.bench.render --batch 64 --resolution 64 --json out.json
 
 Both paths render the same batch of rooms in the same run (warm-up, then the median of
 several timed repetitions with ``block_until_ready``). The scene comes from a builder
@@ -26,7 +26,7 @@ from envs.camera import CameraConfig
 from envs.raycast_pallas import SPECS, tile_visits
 from envs.render import geom_table_from_model, render_batch, table_axes
 from envs.render_ref import render_ref_batch
-from eval.files import write_bytes_atomic
+from eval.jobs.files import write_bytes_atomic
 
 
 @dataclasses.dataclass

@@ -7,37 +7,13 @@ import os
 import re
 import sys
 
-from eval.errors import UsageError
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse with a one-sentence error (no usage dump): `cavr eval: --episodes must ...`."""
-
-    def error(self, message):
-        m = re.match(r"argument (\S+): (.*)", message)
-        if m:  # our own type errors already name the flag
-            flag = m.group(1).split("/")[0]
-            message = m.group(2) if flag in m.group(2) else f"{flag}: {m.group(2)}"
-        self.exit(2, f"{self.prog}: {message[0].upper()}{message[1:].rstrip('.')}. "
-                     f"See '{self.prog} --help'.\n")
-
-
-def _nonneg_int(name):
-    def parse(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got '{text}'") from None
-        if v <= 0:
-            raise argparse.ArgumentTypeError(f"{name} must be a positive integer, got {v}")
-        return v
-    return parse
+from eval.cli.args import Parser, UsageError, positive_int
 
 
 def _add_dataset_args(p, episodes_default=None):
     p.add_argument("--dataset", default="roomr", help="task family: roomr or mrmir (default roomr)")
     p.add_argument("--split", default="test", help="train, val or test (default test)")
-    p.add_argument("--episodes", type=_nonneg_int("--episodes"), default=episodes_default,
+    p.add_argument("--episodes", type=positive_int("--episodes"), default=episodes_default,
                    help="first N episodes of the split (default: %(default)s; none = all)")
     p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
 
@@ -47,7 +23,7 @@ def _add_eval_args(e, out_default, agent=True):
     if agent:
         e.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, "
                        "oracle or null (RoomR's do-nothing baseline)")
-    e.add_argument("--batch", type=_nonneg_int("--batch"), default=8,
+    e.add_argument("--batch", type=positive_int("--batch"), default=8,
                    help="rooms per batch of the compiled episode program (default 8)")
     e.add_argument("--preset", default="quick", choices=("quick", "full"),
                    help="quick (default: 24x24 frames, short stages, minutes on a CPU) or "
@@ -60,7 +36,7 @@ def _add_eval_args(e, out_default, agent=True):
                    "checkpoint folder from train-encoder; default: the shipped one)")
     e.add_argument("--out", default=out_default, help="run folder (default %(default)s)")
     e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
-    e.add_argument("--devices", type=_nonneg_int("--devices"), default=None,
+    e.add_argument("--devices", type=positive_int("--devices"), default=None,
                    help="shard each batch's rooms over the first N local devices (default: "
                    "the most devices that divide --batch)")
 
@@ -73,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="generate a dataset split into a folder")
     _add_dataset_args(g)
     g.add_argument("--out", required=True, help="output folder")
-    g.add_argument("--workers", type=_nonneg_int("--workers"), default=None,
+    g.add_argument("--workers", type=positive_int("--workers"), default=None,
                    help="processes (default: all cores for large splits)")
     g.add_argument("--physics", default="c", help="settling engine: c (MuJoCo's mj_step per "
                    "configuration, default) or mjx (batched mjx.step, one program per scene)")
@@ -141,7 +117,7 @@ def enable_compile_cache() -> None:
     commands that never compile (``--help``, ``merge``) do not pay for importing JAX."""
     if os.environ.get("CAVR_JIT_CACHE", "1") == "0":
         return
-    from eval.files import cache_dir
+    from eval.jobs.files import cache_dir
 
     settings = {"jax_compilation_cache_dir": os.path.join(cache_dir(), "jax"),
                 "jax_persistent_cache_min_compile_time_secs": 1.0}
@@ -165,40 +141,44 @@ def main(argv=None) -> int:
         from train import bench_encoder
         return bench_encoder.main(argv[2:])
     if argv[:1] == ["merge"]:
-        from eval import multihost
+        from eval.scale import multihost
         return multihost.main(argv)
     if argv[:1] == ["bench"]:
-        from eval import bench
+        from eval.bench import main as bench
         try:
             return bench.main(argv[1:])
         except UsageError as err:
             print(f"cavr bench: {err}", file=sys.stderr)
             return 2
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as err:
+        print(f"{getattr(err, 'prog', 'cavr')}: {err}", file=sys.stderr)
+        return 2
     try:
         if args.command == "generate":
-            from eval import commands
+            from eval.jobs import commands
             return commands.generate(args)
         if args.command == "dataset-stats":
-            from eval import commands
+            from eval.jobs import commands
             return commands.dataset_stats(args)
         if args.command == "eval":
-            from eval import multihost
+            from eval.scale import multihost
             multihost.initialize_from_env()  # before anything touches a JAX backend
-            from eval import evaluate
+            from eval.jobs import evaluate
             return evaluate.run(args)
         if args.command == "sweep":
-            from eval import sweep
+            from eval.jobs import sweep
             return sweep.run(args)
         if args.command == "ablate":
-            from eval import ablate
+            from eval.jobs import ablate
             return ablate.run(args)
         if args.command == "visualize":
-            from eval import visualize
+            from eval.jobs import visualize
             return visualize.run(args)
         if args.command == "render":
-            from eval import render_cmd
+            from eval.jobs import render as render_cmd
             return render_cmd.run(args)
     except (UsageError, ValueError, OSError) as err:
         from cavr_jax.encoder_io import EncoderCheckpointError

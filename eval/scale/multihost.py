@@ -3,18 +3,18 @@ devices, and the run folders' partial files are merged by episode id.
 
 Every host generates (or reads from its cache) the same split from the same seed, so episode
 ids, PRNG keys and batches agree everywhere; host `p` of `k` runs batches p, p + k, p + 2k, ...
-(`host_batches`) over a `rooms` mesh of its local devices (`eval.sharding`). Nothing crosses
+(`host_batches`) over a `rooms` mesh of its local devices (`eval.scale.sharding`). Nothing crosses
 hosts during the run, so no cross-host collectives are needed. The hosts either write into one
 shared run folder (their partial files never collide) or into one folder each, merged
 afterwards with
 
-    python -m eval.multihost merge --out runs/all runs/host0 runs/host1
+    python -m eval.scale.multihost merge --out runs/all runs/host0 runs/host1
 
 after which `cavr eval` with the same arguments and `--out runs/all` only assembles the results.
 `docs/SCALING.md` has a worked example.
 
 `cavr eval` uses this as follows: `initialize_from_env()` before anything touches a JAX
-backend (in `eval.cli` before importing `eval.evaluate`; a second call returns the same
+backend (in `eval.cli.main` before importing `eval.jobs.evaluate`; a second call returns the same
 pair), `run_batches(..., batch_ids=host_batches(num_batches, p, k))`, then the results only
 where `should_assemble(part_dir, num_batches, p, k)` is true.
 """
@@ -27,7 +27,7 @@ import os
 import re
 import sys
 
-from eval.errors import UsageError
+from eval.cli.args import Parser, UsageError
 
 ENV_VARS = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
 AUTO_VAR = "CAVR_DISTRIBUTED"  # =1: let jax.distributed detect SLURM, Open MPI, ...
@@ -128,7 +128,7 @@ def should_assemble(part_dir: str, num_batches: int, process_index: int,
     missing = missing_batches(part_dir, num_batches, name)
     if missing:
         print(f"{len(missing)} of {num_batches} batches are not in '{part_dir}' (other hosts' "
-              "folders); merge them with `python -m eval.multihost merge`, then rerun with the "
+              "folders); merge them with `python -m eval.scale.multihost merge`, then rerun with the "
               "same arguments.", file=sys.stderr)
         return False
     return True
@@ -153,7 +153,7 @@ def merge_runs(folders, out: str, name: str = "batch") -> dict:
     an episode id appears twice with different rows, or in two different batches. Writes
     `out/config.json` and one partial file per batch, so that `cavr eval` with the same
     arguments on `out` assembles without running anything. Returns a summary."""
-    from eval.files import write_json_atomic
+    from eval.jobs.files import write_json_atomic
 
     srcs = list(dict.fromkeys(os.path.realpath(f) for f in folders))
     if os.path.exists(os.path.join(out, "config.json")):
@@ -199,7 +199,7 @@ def merge_runs(folders, out: str, name: str = "batch") -> dict:
 
 
 def main(argv=None) -> int:
-    p = __import__("eval.cli", fromlist=["Parser"]).Parser(prog="cavr",
+    p = Parser(prog="cavr",
                                 description="merge per-host run folders by episode id")
     sub = p.add_subparsers(dest="what", required=True)
     m = sub.add_parser("merge", help="merge run folders' partial files into --out")

@@ -7,7 +7,7 @@ import time
 
 from envs import dataset as ds
 from envs.stats import dataset_stats as compute_stats
-from eval.datasets import check_writable, generate_with_progress, get_dataset
+from eval.jobs.datasets import check_writable, generate_with_progress, get_dataset
 
 
 def generate(args) -> int:

@@ -20,11 +20,12 @@ import jax.numpy as jnp
 from envs import metrics as mt
 from envs import truth
 from eval import episode as EP
-from eval import multihost, sharding
-from eval.datasets import get_dataset
+from eval.scale import multihost
+from eval.scale import sharding
+from eval.jobs.datasets import get_dataset
 from eval.errors import UsageError
-from eval.files import write_json_atomic
-from eval.runner import (batches_of, claim_run_folder, collect_rows, mean_ci, run_batches,
+from eval.jobs.files import write_json_atomic
+from eval.jobs.runner import (batches_of, claim_run_folder, collect_rows, mean_ci, run_batches,
                          write_csv_atomic)
 
 AGENTS = EP.AGENTS + ("null",)

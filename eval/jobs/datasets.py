@@ -7,13 +7,13 @@ import os
 from tqdm import tqdm
 
 from envs import dataset as ds
-from eval.files import cache_dir
+from eval.jobs.files import cache_dir
 
 
 def check_writable(folder: str) -> None:
     """Fails early (OSError) when `folder` cannot be created or written."""
     os.makedirs(folder, exist_ok=True)
-    from eval.files import temp_name
+    from eval.jobs.files import temp_name
 
     probe = temp_name(os.path.join(folder, ".cavr-write-probe"))
     with open(probe, "w") as fh:

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from eval.errors import UsageError
-from eval.files import write_bytes_atomic, write_json_atomic
+from eval.jobs.files import write_bytes_atomic, write_json_atomic
 
 CELL = 0.05  # observation map cell (metres)
 LATTICE = 0.25  # reachable lattice spacing (metres); cell i is at x = 0.25 i
@@ -271,8 +271,8 @@ def _load_task(args):
     import jax
 
     from envs import env as E
-    from eval.datasets import get_dataset
-    from eval.runner import episode_keys
+    from eval.jobs.datasets import get_dataset
+    from eval.jobs.runner import episode_keys
 
     k = args.episode
     arrays, manifest = get_dataset(args.dataset, args.split, None if args.data else k + 1,
@@ -290,8 +290,8 @@ def _load_task(args):
 
 def run(args) -> int:
     from eval import episode as EP
-    from eval import evaluate as EV
-    from eval.datasets import check_writable
+    from eval.jobs import evaluate as EV
+    from eval.jobs.datasets import check_writable
 
     if args.agent not in EP.AGENTS:
         raise UsageError(f"Unknown agent '{args.agent}'; known: {', '.join(EP.AGENTS)}.")

@@ -18,11 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval import episode as EP
-from eval import evaluate as EV
-from eval import sharding
+from eval.jobs import evaluate as EV
+from eval.scale import sharding
 from eval.errors import UsageError
-from eval.files import write_bytes_atomic, write_json_atomic
-from eval.runner import collect_rows, mean_ci, run_batches, write_csv_atomic
+from eval.jobs.files import write_bytes_atomic, write_json_atomic
+from eval.jobs.runner import collect_rows, mean_ci, run_batches, write_csv_atomic
 
 SWEEP_METRICS = EV.METRIC_KEYS + ("objects_seen_close", "coverage")
 LABELS = {"success": "Success", "fixed_strict": "Fixed Strict",

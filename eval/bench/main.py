@@ -1,8 +1,8 @@
 """`cavr bench ...`: benchmarks that print and write JSON (never tests).
 
 `cavr bench episode|sweep ...` time the compiled episode and sweep programs per device count
-(`eval.bench_episode`); `cavr bench compile ...` times the episode program's trace, lowering
-and compile apart and counts its equations by source function (`eval.bench_compile`).
+(`eval.bench.episode`); `cavr bench compile ...` times the episode program's trace, lowering
+and compile apart and counts its equations by source function (`eval.bench.compile`).
 
 `cavr bench render --batch B --resolution R [--json PATH]` renders the `roomr` template (a
 generated scene, rooms differing in configuration and camera pose) with the fused fast path
@@ -16,9 +16,10 @@ import json
 import numpy as np
 
 from envs import dataset as ds
-from eval.files import write_json_atomic
+from eval.cli.args import Parser
+from eval.jobs.files import write_json_atomic
 from envs import template as tp
-from eval import bench_render
+from eval.bench import render as bench_render
 
 
 def roomr_scene(batch: int, seed: int = 0) -> bench_render.BenchScene:
@@ -43,7 +44,7 @@ def roomr_scene(batch: int, seed: int = 0) -> bench_render.BenchScene:
 
 def main(argv) -> int:
 
-    p = __import__("eval.cli", fromlist=["Parser"]).Parser(prog="cavr bench")
+    p = Parser(prog="cavr bench")
     sub = p.add_subparsers(dest="what", required=True)
     r = sub.add_parser("render", help="frames/s of the fast path and the mjx.ray reference")
     r.add_argument("--batch", type=int, default=64)
@@ -72,7 +73,8 @@ def main(argv) -> int:
                         "render alone, the step without its render, and the "
                         "navigation-only step without its render")
     t.add_argument("--json", default=None, help="also write the record here")
-    from eval import bench_compile, bench_episode
+    from eval.bench import compile as bench_compile
+    from eval.bench import episode as bench_episode
     bench_episode.add_parsers(sub)
     bench_compile.add_parser(sub)
     a = p.parse_args(argv)

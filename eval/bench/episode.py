@@ -7,7 +7,7 @@
 Both generate (or read from the cache) N `roomr` episodes of a split, build the program exactly
 as `cavr eval` / the sweep do (`eval.evaluate.episode_config`, `make_params`,
 `load_encoder_params`), and for each requested device count put a batch's rooms on a `rooms`
-mesh (`eval.sharding`). Compilation is timed on its own (`.lower(...).compile()`); then one
+mesh (`eval.scale.sharding`). Compilation is timed on its own (`.lower(...).compile()`); then one
 batch runs untimed (warm-up) and R repetitions each run all N episodes in batches of B: inputs
 placed on the mesh, the program, `block_until_ready`, outputs gathered to the host. The
 figure is the median repetition. Scaling efficiency at n devices = (episodes/s at n) /
@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from eval import sharding
+from eval.scale import sharding
 from eval.errors import UsageError
 
 COLLECTIVES = ("all-reduce", "all-gather", "all-to-all", "collective-permute",
@@ -96,9 +96,9 @@ def _setup(a):
     """(cfg, params, params_over, enc, host batches) as `cavr eval` would build them."""
     from envs import env as E
     from envs.dataset import DatasetError
-    from eval import evaluate as ev
-    from eval.datasets import get_dataset
-    from eval.runner import batches_of, episode_keys
+    from eval.jobs import evaluate as ev
+    from eval.jobs.datasets import get_dataset
+    from eval.jobs.runner import batches_of, episode_keys
 
     if a.episodes <= 0 or a.batch <= 0 or a.reps <= 0:
         raise UsageError(f"--episodes, --batch and --reps must be positive, got {a.episodes}, "
@@ -234,7 +234,7 @@ def bench_episode(a) -> dict:
 def bench_sweep(a) -> dict:
     from eval import episode as EP
 
-    from eval.sweep import parse_values
+    from eval.jobs.sweep import parse_values
 
     values = parse_values(a.param, a.values)
     counts = device_counts(a.devices)
@@ -287,7 +287,7 @@ def bench_sweep(a) -> dict:
 
 def run(a) -> dict:
     """Runs `cavr bench episode|sweep` from parsed arguments; prints and writes the record."""
-    from eval.files import write_json_atomic
+    from eval.jobs.files import write_json_atomic
 
     rec = bench_episode(a) if a.what == "episode" else bench_sweep(a)
     print(json.dumps(rec))

@@ -7,8 +7,8 @@ mean relative gap, and the time per batch (the first call, which compiles, apart
 
 Usage::
 
-    python -m eval.bench_matching --problems 500 --size 8 --json out.json
-    python -m eval.bench_matching --problems 200 --size 4 8 16
+    python -m eval.bench.matching --problems 500 --size 8 --json out.json
+    python -m eval.bench.matching --problems 200 --size 4 8 16
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from cavr_jax.matching import assign, matching_weights
-from eval.files import write_bytes_atomic
+from eval.jobs.files import write_bytes_atomic
 
 METHODS = {
     "hungarian": {"method": "hungarian"},

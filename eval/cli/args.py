@@ -1,0 +1,48 @@
+"""Argument parsing of every `cavr` command: one parser class, one-sentence errors.
+
+`Parser.error` raises `UsageError` (one sentence naming the value and what is allowed); the
+command's entry point prints it after its name (`cavr eval: --episodes must ...`) and exits
+with code 2. The training commands (`train/`) use the same class."""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+from eval.errors import UsageError
+
+__all__ = ["Parser", "UsageError", "positive_int", "int_at_least"]
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse whose errors are one sentence (no usage dump), raised as `UsageError`."""
+
+    def error(self, message):
+        m = re.match(r"argument (\S+): (.*)", message)
+        if m:  # our own type errors already name the flag
+            flag = m.group(1).split("/")[0]
+            message = m.group(2) if flag in m.group(2) else f"{flag}: {m.group(2)}"
+        err = UsageError(f"{message[0].upper()}{message[1:].rstrip('.')}.")
+        err.prog = self.prog  # the (sub)command whose arguments were wrong
+        raise err
+
+
+def int_at_least(name: str, low: int):
+    """An argparse `type` accepting integers >= `low`."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got '{text}'") from None
+        if value < low:
+            what = "a positive integer" if low == 1 else f"at least {low}"
+            raise argparse.ArgumentTypeError(f"{name} must be {what}, got {value}")
+        return value
+
+    return parse
+
+
+def positive_int(name: str):
+    """An argparse `type` accepting integers >= 1."""
+    return int_at_least(name, 1)
