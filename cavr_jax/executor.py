@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 
 from cavr_jax import actions as A
-from cavr_jax.exploration import ExploreConfig, _nav_action, _pitch_action, _perceive
-from cavr_jax.exploration import AgentState
+from cavr_jax.navigation import ExploreConfig, nav_action, pitch_action, perceive
+from cavr_jax.navigation import AgentState
 from cavr_jax.planning import lattice_to_world
 
 GO_PICK, GO_DROP, TRY_OPEN, NEXT = 0, 1, 2, 3
@@ -72,11 +72,11 @@ def _approach_mask(target, cfg: ExploreConfig):
     return band[..., None] & (jnp.arange(4) == heading[..., None])
 
 
-def exec_step(ag: AgentState, ex: ExecState, obs: dict, nav_budget, cfg: ExploreConfig):
+def exec_step(ag: AgentState, ex: ExecState, obs, nav_budget, cfg: ExploreConfig):
     """One rearrangement step. Returns (agent_state, exec_state, action_id, point (3,))."""
-    ag, free, pos, heading, pitch = _perceive(ag, obs, cfg)
-    ok = jnp.asarray(obs["action_success"], bool)
-    holding = jnp.asarray(obs["holding"], bool)
+    ag, free, pos, heading, pitch = perceive(ag, obs, cfg)
+    ok = jnp.asarray(obs.action_success, bool)
+    holding = jnp.asarray(obs.holding, bool)
     k = jnp.clip(ex.goal, 0, ex.valid.shape[0] - 1)
     # Outcome of the last interaction.
     phase = ex.phase
@@ -108,17 +108,17 @@ def exec_step(ag: AgentState, ex: ExecState, obs: dict, nav_budget, cfg: Explore
     k = jnp.clip(goal, 0, ex.valid.shape[0] - 1)
     target = jnp.where(phase == GO_DROP, ex.place[k], ex.pick[k])
 
-    cam = obs["pose"][:3]
+    cam = obs.pose[:3]
     mask = _approach_mask(target, cfg) & ~tried[..., None]
     at_pose = mask[pos[0], pos[1], heading]
     want_pitch = _target_pitch(cam, target)
-    nav = _nav_action(free, mask, pos, heading, cfg)
+    nav = nav_action(free, mask, pos, heading, cfg)
     act = jnp.where(phase == GO_PICK, A.PICKUP, jnp.where(phase == GO_DROP, A.DROP,
                                                           A.OPEN_CLOSE))
-    action = jnp.where(at_pose, jnp.where(pitch != want_pitch, _pitch_action(pitch, want_pitch),
+    action = jnp.where(at_pose, jnp.where(pitch != want_pitch, pitch_action(pitch, want_pitch),
                                           act), nav)
     # Over budget while holding: put it down in front of the agent.
-    yaw = obs["pose"][3]
+    yaw = obs.pose[3]
     front = jnp.array([cam[0] + 0.6 * jnp.cos(yaw), cam[1] + 0.6 * jnp.sin(yaw), 0.0])
     give_up = over & holding
     action = jnp.where(give_up, A.DROP, action)

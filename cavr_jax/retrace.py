@@ -14,15 +14,15 @@ import jax.numpy as jnp
 from jax import Array
 
 from cavr_jax import actions as A
-from cavr_jax.exploration import (
+from cavr_jax.navigation import (
     AgentState,
     ExploreConfig,
-    _idle,
-    _lattice_pose,
-    _nav_action,
-    _perceive,
-    _pitch_action,
-    _reach_from,
+    idle,
+    lattice_pose,
+    nav_action,
+    perceive,
+    pitch_action,
+    reach_from,
     init_agent_state,
 )
 from cavr_jax.planning import UNREACHABLE
@@ -37,18 +37,18 @@ def start_retrace(state: AgentState, cfg: ExploreConfig, keep_map: bool = True) 
     )
 
 
-def retrace_step(state: AgentState, obs: dict, cfg: ExploreConfig) -> tuple[AgentState, Array]:
+def retrace_step(state: AgentState, obs, cfg: ExploreConfig) -> tuple[AgentState, Array]:
     """One unshuffle retrace step (state from ``start_retrace``; obs, cfg as ``explore_step``).
 
     Returns:
       ``(state, action_id)``; ``state.align[u]``: walkthrough frame aligned with unshuffle
       frame ``u`` (or -1); ``DONE`` after the last pose or ``retrace_budget`` actions.
     """
-    st, free, pos, heading, pitch = _perceive(state, obs, cfg)
+    st, free, pos, heading, pitch = perceive(state, obs, cfg)
     lx, ly = cfg.lat_shape
     n = st.traj_len
-    rp, rh, rpi = _lattice_pose(st.traj, cfg)
-    d_from = _reach_from(free, pos, heading, cfg)
+    rp, rh, rpi = lattice_pose(st.traj, cfg)
+    d_from = reach_from(free, pos, heading, cfg)
     reach = d_from[rp[:, 0], rp[:, 1], rh] < UNREACHABLE
     idx = jnp.arange(st.traj.shape[0])
 
@@ -69,8 +69,8 @@ def retrace_step(state: AgentState, obs: dict, cfg: ExploreConfig) -> tuple[Agen
     k = skip(jnp.where(match, next_after(k, False), k), False)
     kk = jnp.clip(k, 0, idx.shape[0] - 1)
     goal_mask = jnp.zeros((lx, ly, 4), jnp.bool_).at[rp[kk, 0], rp[kk, 1], rh[kk]].set(True)
-    nav = _nav_action(free, goal_mask, pos, heading, cfg)
-    action = jnp.where(pitch != rpi[kk], _pitch_action(pitch, rpi[kk]), nav)
+    nav = nav_action(free, goal_mask, pos, heading, cfg)
+    action = jnp.where(pitch != rpi[kk], pitch_action(pitch, rpi[kk]), nav)
     action = jnp.where((k >= n) | (st.u >= cfg.retrace_budget), A.DONE, action).astype(jnp.int32)
     new = st._replace(
         last_action=action,
@@ -80,4 +80,4 @@ def retrace_step(state: AgentState, obs: dict, cfg: ExploreConfig) -> tuple[Agen
         u=st.u + 1,
         align=align,
     )
-    return _idle(state, new, action)
+    return idle(state, new, action)

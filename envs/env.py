@@ -1,7 +1,9 @@
 """The rearrangement environment: a functional single-room API, vmapped outside.
 
 `reset(task, stage) -> State` and `step(state, action, point) -> State`; `State.obs` is the
-observation of docs/CONVENTIONS.md (rgb, depth, pose, action_success, holding). Everything is
+agent's typed `Observation` of docs/CONVENTIONS.md (rgb, depth, pose, action_success, holding,
+and nothing else); the simulator's own cache of that frame (the hit-geom image and the geom
+poses the next step reuses) is `State.sim`, a `SimFrame`. Everything is
 fixed-shape: a room that is done idles (every action a no-op), out-of-range actions are a
 no-op that reports failure, and no branch depends on a traced value.
 
@@ -28,13 +30,13 @@ from envs import mjx_model, observe
 from envs import template as tp
 from envs import truth
 from envs.camera import CameraConfig, camera_rotation
+from envs.navigation import CAMERA_HEIGHT
 from envs.render import raycast
 from envs.render_ref import render_ref
 
 WALKTHROUGH, UNSHUFFLE = 0, 1
 STEP = 0.25  # m per move
 AGENT_RADIUS = 0.2
-CAMERA_HEIGHT = 1.5
 REACH = 1.5  # m, horizontal distance from the agent's axis to an object / goal
 POINT_RADIUS = 0.3  # m, point to object box
 SNAP_RADIUS = 0.5  # m, drop point to goal centre for RoomR's snap
@@ -81,6 +83,26 @@ class Task:
 
 
 @struct.dataclass
+class Observation:
+    """What the agent sees after an action (docs/CONVENTIONS.md), and nothing else."""
+
+    rgb: jax.Array  # (H, W, 3) uint8
+    depth: jax.Array  # (H, W) float32 metres along the optical axis
+    pose: jax.Array  # (5,) float32 camera x, y, z, yaw, pitch
+    action_success: jax.Array  # () bool, whether the last action succeeded
+    holding: jax.Array  # () bool, whether an object is in the hand
+
+
+@struct.dataclass
+class SimFrame:
+    """The simulator's cache of an observation's frame (never shown to the agent)."""
+
+    geom_id: jax.Array  # (H, W) int32 geom hit by each pixel's ray (-1: none)
+    geom_xpos: jax.Array  # (ngeom, 3) the kinematics of the observed configuration: the next
+    geom_xmat: jax.Array  # (ngeom, 3, 3) step's collision and interaction tests reuse them
+
+
+@struct.dataclass
 class State:
     task: Task
     qpos: jax.Array  # (nq,)
@@ -94,10 +116,12 @@ class State:
     steps: jax.Array  # () int32
     done: jax.Array  # () bool
     success: jax.Array  # () bool, whether the last action succeeded (True after a reset)
-    # the observation of this qpos and pose (reset and step render it, or `observed`; step
-    # reuses its kinematics), so a state whose qpos is replaced by hand is observed again
-    # before a step; {} for a state made with observe_now=False
-    obs: dict
+    # the observation of this qpos and pose and the simulator's cache of its frame (reset and
+    # step render them, or `observed`; step reuses the cached kinematics), so a state whose
+    # qpos is replaced by hand is observed again before a step; None for a state made with
+    # observe_now=False
+    obs: Observation | None
+    sim: SimFrame | None
 
 
 @functools.lru_cache(maxsize=None)
@@ -120,13 +144,19 @@ def pose_of(xy, heading, pitch) -> jax.Array:
                       pitch * (jnp.pi / 6)], jnp.float32)
 
 
-def _kinematics(cfg: EnvConfig, fields, qpos):
+def geom_object_slots(family: str) -> np.ndarray:
+    """(ngeom,) the object slot each geom of the family's template belongs to (-1: none)."""
+    return _static(family)["geom_obj"]
+
+
+def kinematics(cfg: EnvConfig, fields, qpos):
+    """(geom_xpos (ngeom, 3), geom_xmat (ngeom, 3, 3)) of configuration `qpos`."""
     st = _static(cfg.family)
     xpos, xmat, _ = mjx_model.kinematics(st["mx"], fields, qpos)
     return xpos, xmat
 
 
-def _observe(cfg: EnvConfig, state: State, success) -> dict:
+def _observe(cfg: EnvConfig, state: State, success) -> tuple[Observation, SimFrame]:
     f = state.task.fields
     pose = pose_of(state.xy, state.heading, state.pitch)
     if cfg.renderer == "ref":
@@ -139,31 +169,24 @@ def _observe(cfg: EnvConfig, state: State, success) -> dict:
                            geom_rgba=f["geom_rgba"], active=table.active)
         frame["rgb"] = jnp.zeros(frame["depth"].shape + (3,), jnp.uint8)
     else:
-        xpos, xmat = _kinematics(cfg, f, state.qpos)
+        xpos, xmat = kinematics(cfg, f, state.qpos)
         table = observe.room_table(cfg.family, f, cfg.render_capacity)
         frame = observe.render(xpos, xmat, table, pose, cfg.camera, chunk=cfg.render_chunk)
-    return {"rgb": frame["rgb"], "depth": frame["depth"],
-            "pose": pose, "action_success": jnp.asarray(success, bool), "holding": state.held >= 0,
-            "_geom_id": frame["geom_id"],
-            # the kinematics of this observation's configuration: the next step's collision
-            # and interaction tests start from the same qpos, so they reuse it
-            "_geom_xpos": xpos, "_geom_xmat": xmat}
-
-
-def agent_view(obs: dict) -> dict:
-    """The observation without the simulator-only entries (what the agent may see)."""
-    return {k: v for k, v in obs.items() if not k.startswith("_")}
+    obs = Observation(rgb=frame["rgb"], depth=frame["depth"], pose=pose,
+                      action_success=jnp.asarray(success, bool), holding=state.held >= 0)
+    return obs, SimFrame(geom_id=frame["geom_id"], geom_xpos=xpos, geom_xmat=xmat)
 
 
 def observed(cfg: EnvConfig, state: State) -> State:
     """`state` with its observation rendered (of its qpos, pose and last action's success)."""
-    return state.replace(obs=_observe(cfg, state, state.success))
+    obs, sim = _observe(cfg, state, state.success)
+    return state.replace(obs=obs, sim=sim)
 
 
 def reset(cfg: EnvConfig, task: Task, stage, observe_now: bool = True) -> State:
     """The start of a stage: walkthrough = goal configuration, unshuffle = shuffled one.
 
-    `observe_now` (static): False leaves `obs` empty for a loop that calls `observed` at the
+    `observe_now` (static): False leaves `obs` and `sim` None for a loop that calls `observed` at the
     top of its body (one render in its program instead of one here and one in `step`)."""
     lay = _static(cfg.family)["lay"]
     stage = jnp.asarray(stage, jnp.int32)
@@ -172,18 +195,18 @@ def reset(cfg: EnvConfig, task: Task, stage, observe_now: bool = True) -> State:
               heading=task.agent_start[2].astype(jnp.int32), pitch=jnp.int32(0), stage=stage,
               held=jnp.int32(-1), held_quat=jnp.array([1.0, 0, 0, 0], jnp.float32),
               placed=jnp.zeros(lay.cap.objects, bool), steps=jnp.int32(0),
-              done=jnp.bool_(False), success=jnp.bool_(True), obs={})
+              done=jnp.bool_(False), success=jnp.bool_(True), obs=None, sim=None)
     return observed(cfg, s) if observe_now else s
 
 
-def _blocked(cfg: EnvConfig, state: State, xy, kinematics=None) -> jax.Array:
+def _blocked(cfg: EnvConfig, state: State, xy, kin=None) -> jax.Array:
     """Whether the agent's disc at `xy` overlaps blocking geometry in its height band.
 
-    `kinematics` is `(geom_xpos, geom_xmat)` of `state.qpos` when the caller has it already.
+    `kin` is `(geom_xpos, geom_xmat)` of `state.qpos` when the caller has it already.
     """
     st = _static(cfg.family)
     f = state.task.fields
-    xpos, xmat = _kinematics(cfg, f, state.qpos) if kinematics is None else kinematics
+    xpos, xmat = kinematics(cfg, f, state.qpos) if kin is None else kin
     g = jnp.asarray(st["blockers"])
     size = f["geom_size"][g]
     half = jnp.einsum("gij,gj->gi", jnp.abs(xmat[g]), size)
@@ -255,7 +278,7 @@ def _interact(cfg: EnvConfig, state: State, action, point, interact, xpos, xmat)
          (xpos[og], st["geom_open"], jnp.max(f["geom_size"][og], -1))], cfg)
     vis_obj = centre_seen | top_seen
     # ... or some pixel of the current frame shows it
-    gid = state.obs["_geom_id"]
+    gid = state.sim.geom_id
     vis_obj = vis_obj | _visible_slots(gid, st["geom_obj"], lay.cap.objects)
     vis_open = vis_open | _visible_slots(gid, st["geom_open"], lay.num_openables)
 
@@ -319,17 +342,17 @@ def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True,
     `interactions` (static): False for a stage whose agent only navigates (the walkthrough,
     the unshuffle's retrace): PICKUP, DROP and OPEN_CLOSE then fail as they do outside the
     unshuffle stage, and the step's program has no visibility or drop ray casts.
-    `observe_now` (static): False returns the state unobserved (`obs` empty; see `reset`)."""
+    `observe_now` (static): False returns the state unobserved (`obs` and `sim` None; see `reset`)."""
     action = jnp.asarray(action, jnp.int32)
     point = jnp.asarray(point, jnp.float32)
     active = ~state.done
     interact = active & (state.stage == UNSHUFFLE)
     yaw = state.heading * (jnp.pi / 2)
-    if not state.obs:
+    if state.sim is None:
         raise ValueError("env.step needs an observed state; a state made with "
                          "observe_now=False gets its observation from env.observed(cfg, state).")
     # the kinematics of state.qpos (collision and interactions), from its observation
-    xpos, xmat = state.obs["_geom_xpos"], state.obs["_geom_xmat"]
+    xpos, xmat = state.sim.geom_xpos, state.sim.geom_xmat
 
     # Navigation.
     ahead = state.xy + STEP * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
@@ -359,7 +382,7 @@ def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True,
                         held_quat=held_quat, placed=placed,
                         steps=state.steps + active.astype(jnp.int32),
                         done=state.done | done_now, success=success)
-    return observed(cfg, new) if observe_now else new.replace(obs={})
+    return observed(cfg, new) if observe_now else new.replace(obs=None, sim=None)
 
 
 def tasks_from_dataset(arrays: dict, rows) -> Task:

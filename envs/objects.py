@@ -54,16 +54,15 @@ class ObjectInstance:
     mass: float
 
 
-def quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) unit quaternion -> (3, 3) rotation matrix."""
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+def quat_to_mat(q, xp=np):
+    """(..., 4) (w, x, y, z) unit quaternions -> (..., 3, 3) rotation matrices; `xp` is the
+    array module (NumPy for the generator, `jax.numpy` in `envs.truth`)."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return xp.stack([
+        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        xp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        xp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
 
 
 def _part_extent(slot: int, size, pos, quat):

@@ -9,18 +9,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from envs import objects
 from envs.template import Layout
 
 
 def quat_to_mat(q):
     """(..., 4) (w, x, y, z) -> (..., 3, 3); normalises first."""
     q = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return objects.quat_to_mat(q, jnp)
 
 
 def object_poses(layout: Layout, qpos):

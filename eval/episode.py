@@ -1,13 +1,13 @@
-"""The whole episode as one jit-compiled program: walkthrough, unshuffle retrace, matching,
-rearrangement, settling and the RoomR metrics, for one room (vmapped over rooms outside).
+"""The whole episode as one jit-compiled program: the loop of env steps and agent steps.
 
-Stages are `lax.scan`s of fixed length, so every room of a batch stays in lockstep; a room that
-is done idles under a mask. Agents: `cavr` (closer-aligned-retrace walkthrough, diff-cloud,
-entities, matching), `coverage` (the same with the coverage walkthrough), `category` (CAVR,
-but entities carry a ground-truth shape-family label, optionally noisy, and only same-label
-pairs match: a stand-in for detector-based methods), `oracle` (true changes handed to the same
-executor: the executor's ceiling). Families: `roomr` (one room) and `mrmir` (apartments; the
-walkthrough budget is the task's, capped at `walk_steps`).
+Walkthrough, unshuffle retrace, planning, rearrangement, settling and the RoomR metrics, for
+one room (vmapped over rooms outside). Stages are `lax.scan`s of fixed length, so every room
+of a batch stays in lockstep; a room that is done idles under a mask. The agent (any entry of
+`cavr_jax.registry`) sees only observations; this module keeps the ground-truth diagnostics
+(objects seen, floor covered), hands the agent what its registry entry needs (true changes,
+category labels) and computes the metrics. It never reads the agent's state. Families:
+`roomr` (one room) and `mrmir` (apartments; the walkthrough budget is the task's, capped at
+`walk_steps`).
 """
 
 from __future__ import annotations
@@ -20,11 +20,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cavr_jax import changes, entities, executor, exploration, features, retrace
+from cavr_jax import agent as AG
+from cavr_jax import changes, features
 from cavr_jax.geometry import Intrinsics
 from cavr_jax.mapping import MapConfig
-from cavr_jax.matching import MODES as MATCH_MODES
+from cavr_jax.matching import METHODS
+from cavr_jax.matching import MODES as MATCH_MODES  # noqa: F401  (EP.MATCH_MODES)
+from cavr_jax.navigation import ExploreConfig
 from cavr_jax.planning import LatticeConfig
+from cavr_jax.registry import AGENTS as AGENT_REGISTRY
+from cavr_jax.registry import make_agent
 from envs import env as E
 from envs import metrics as mt
 from envs import template as tp
@@ -33,9 +38,8 @@ from envs.batching import per_room
 from envs.camera import CameraConfig, backproject
 from envs.objects import FAMILIES as SHAPE_FAMILIES
 
-AGENTS = ("cavr", "coverage", "category", "oracle")
+AGENTS = tuple(AGENT_REGISTRY)
 MAP_CELLS = {"roomr": 256, "mrmir": 512}  # 5 cm cells per side: 12.8 m and 25.6 m
-# --set render_kernel -> EnvConfig.render_chunk
 RENDER_KERNELS = {"scan": 1, "pallas": "pallas", "pallas-shade": "pallas-shade"}
 CATEGORY_RADIUS = 0.5  # an entity takes the label of the nearest object within this (metres)
 
@@ -61,8 +65,6 @@ class EpisodeConfig:
     render_kernel: str = "scan"  # frame search: scan, pallas, pallas-shade (RENDER_KERNELS)
 
     def __post_init__(self):
-        from cavr_jax.matching import METHODS
-
         for name, value, allowed in (("agent", self.agent, AGENTS),
                                      ("family", self.family, tuple(MAP_CELLS)),
                                      ("match_method", self.match_method, METHODS),
@@ -86,11 +88,11 @@ class EpisodeConfig:
     def layout(self):
         return tp.template_model(self.family)[1]
 
-    def explore(self) -> exploration.ExploreConfig:
+    def explore(self) -> ExploreConfig:
         # Lattice cell a <-> world 0.25 (a - 1): cell centres on the simulator's lattice.
         n = self.map_cells or MAP_CELLS[self.family]
         m = MapConfig(shape=(n, n), origin=(-0.275, -0.275))
-        return exploration.ExploreConfig(
+        return ExploreConfig(
             map=m, lattice=LatticeConfig(), intr=Intrinsics(self.resolution, self.resolution),
             budget=self.walk_steps, retrace_budget=self.unshuffle_steps)
 
@@ -98,9 +100,20 @@ class EpisodeConfig:
         return changes.DiffCloudConfig(capacity=self.diff_capacity,
                                        feat_dim=features.DEFAULT_FEATURES.dim)
 
+    def agent_config(self, encoder: bool = True) -> AG.AgentConfig:
+        return AG.AgentConfig(explore=self.explore(), diff=self.diff(),
+                              max_entities=self.max_entities, max_goals=self.max_goals,
+                              match_method=self.match_method,
+                              use_encoder=self.use_encoder and encoder)
+
+    def needs(self) -> tuple[str, ...]:
+        """What the agent's registry entry asks the episode to hand over."""
+        return AGENT_REGISTRY[self.agent].needs
+
 
 class Params(NamedTuple):
-    """Traced agent parameters (a sweep vmaps over any of them)."""
+    """Traced parameters of an episode (a sweep vmaps over any of them): the agent's
+    (`cavr_jax.agent.AgentParams`, same names and order) and the episode's own."""
 
     epsilon_d: jax.Array
     change_threshold: jax.Array
@@ -110,27 +123,29 @@ class Params(NamedTuple):
     label_noise: jax.Array  # category baseline: probability that a label is replaced at random
     match_weights: jax.Array  # index into cavr_jax.matching.MODES: uniform, visual, geometric, both
 
+    def agent(self) -> AG.AgentParams:
+        return AG.AgentParams(**{k: getattr(self, k) for k in AG.AgentParams._fields})
+
 
 def default_params() -> Params:
-    return Params(jnp.float32(1.5), jnp.float32(0.05), jnp.float32(0.1), jnp.int32(3),
-                  jnp.float32(-jnp.inf), jnp.float32(0.0), jnp.int32(MATCH_MODES.index("both")))
+    return Params(label_noise=jnp.float32(0.0), **AG.default_params()._asdict())
 
 
 PARAM_NAMES = Params._fields
 INT_PARAMS = ("dbscan_min_samples", "match_weights")
 
 
-def _walkthrough_truth(close, seen, obs, cfg: EpisodeConfig):
+def _walkthrough_truth(close, seen, obs, sim, cfg: EpisodeConfig):
     """Ground-truth walkthrough diagnostics of one frame (its pixels back-projected once).
 
     `close`: per-object minimum horizontal distance from which a pixel of it has been seen;
     `seen`: the 0.25 m lattice cells in which a floor point has been seen."""
     lay = cfg.layout()
-    gid = obs["_geom_id"].reshape(-1)
-    pts = backproject(obs["depth"], obs["pose"], cfg.env().camera).reshape(-1, 3)
-    geom_obj = jnp.asarray(E._static(cfg.family)["geom_obj"])
+    gid = sim.geom_id.reshape(-1)
+    pts = backproject(obs.depth, obs.pose, cfg.env().camera).reshape(-1, 3)
+    geom_obj = jnp.asarray(E.geom_object_slots(cfg.family))
     slot = jnp.where(gid >= 0, geom_obj[jnp.maximum(gid, 0)], -1)
-    d = jnp.linalg.norm(pts[:, :2] - obs["pose"][:2], axis=-1)
+    d = jnp.linalg.norm(pts[:, :2] - obs.pose[:2], axis=-1)
     close = close.at[jnp.where(slot >= 0, slot, lay.cap.objects)].min(d, mode="drop")
     ij = jnp.round(pts[:, :2] / 0.25).astype(jnp.int32)
     n = seen.shape[0]
@@ -150,7 +165,7 @@ def _oracle_goals(cfg: EpisodeConfig, task: E.Task):
     start, _ = truth.object_poses(lay, task.start_qpos)
     goal, _ = truth.object_poses(lay, task.goal_qpos)
     moved = task.fields["obj_valid"] & (jnp.linalg.norm(start - goal, axis=-1) > 1e-3)
-    xs, _ = E._kinematics(cfg.env(), task.fields, task.start_qpos)
+    xs, _ = E.kinematics(cfg.env(), task.fields, task.start_qpos)
     og = jnp.asarray(lay.openable_geoms)
     oq = jnp.asarray(lay.openable_qpos)
     ochg = task.fields["open_valid"] & (jnp.abs(task.start_qpos[oq] - task.goal_qpos[oq]) > 1e-6)
@@ -177,31 +192,43 @@ def category_labels(cfg: EpisodeConfig, task: E.Task, centroid, valid, qpos, noi
     return jnp.where(valid, jnp.where(flip, rand, label), -1)
 
 
-def _walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, keep: str):
+def plan_inputs(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key):
+    """What the agent's registry entry needs at planning time (`cavr_jax.agent.PlanInputs`)."""
+    needs = cfg.needs()
+    keys = jax.random.split(key)
+    qpos = (task.goal_qpos, task.start_qpos)  # moved entities: goal; protruding: start
+
+    def labels(centroid, valid, part):
+        return category_labels(cfg, task, centroid, valid, qpos[part], params.label_noise,
+                               keys[part])
+
+    return AG.PlanInputs(encoder_params if "encoder" in needs else None,
+                         labels if "labels" in needs else None,
+                         _oracle_goals(cfg, task) if "truth" in needs else None)
+
+
+def _walkthrough(cfg: EpisodeConfig, agent, params: Params, task: E.Task, key, record: bool):
     """The walkthrough stage: (final env state, agent state, closest distance per object,
-    floor cells seen, per-step records). `keep` (static): "none", "frames" (depth, rgb,
-    pose per step, for the unshuffle's aligned frames) or "record" (frames and figure data).
-    """
-    ecfg, xcfg = cfg.env(), cfg.explore()
+    floor cells seen, per-step records (with `record`, static: frames and maps; else None))."""
+    ecfg = cfg.env()
     zero3 = jnp.zeros(3, jnp.float32)
-    xparams = exploration.ExploreParams(params.epsilon_d, task.fields["explore_budget"])
-    walk_fn = exploration.coverage_step if cfg.agent == "coverage" else exploration.explore_step
+    ap = params.agent()
+    budget = task.fields["explore_budget"]
 
     def body(carry, _):
         ws, ag, close, floor = carry
         ws = E.observed(ecfg, ws)  # the one render of the body (reset and step leave it)
         obs = ws.obs
-        close, floor = _walkthrough_truth(close, floor, obs, cfg)
-        ag, a = walk_fn(ag, E.agent_view(obs), xparams, xcfg)
-        rec = None if keep == "none" else (obs["depth"], obs["rgb"], obs["pose"])
-        if keep == "record":
-            rec = rec + ({"observation_distance": ag.map.observation_distance,
-                          "obstacle": ag.map.obstacle, "action": a, "done": ws.done},)
+        close, floor = _walkthrough_truth(close, floor, obs, ws.sim, cfg)
+        ag, a, info = agent.walkthrough_step(ag, obs, ap, budget)
+        rec = None
+        if record:
+            rec = {"depth": obs.depth, "rgb": obs.rgb, "pose": obs.pose, "action": a,
+                   "done": ws.done, **info}
         return (E.step(ecfg, ws, a, zero3, interactions=False, observe_now=False), ag, close,
                 floor), rec
 
-    init = (E.reset(ecfg, task, E.WALKTHROUGH, observe_now=False),
-            exploration.init_agent_state(xcfg, key),
+    init = (E.reset(ecfg, task, E.WALKTHROUGH, observe_now=False), agent.init(key),
             jnp.full(cfg.layout().cap.objects, jnp.inf),
             jnp.zeros(task.fields["reachable"].shape, bool))
     init = per_room(init, key)
@@ -211,94 +238,54 @@ def _walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, keep: st
 
 def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key,
                 record: bool = False):
-    """One episode of one room. Returns a dict of metrics and diagnostics (scalars); with
-    `record` (static) also a dict of per-step records for figures (`eval.jobs.visualize`)."""
-    ecfg, xcfg, dcfg = cfg.env(), cfg.explore(), cfg.diff()
+    """One episode of one room. Returns a dict of metrics and diagnostics (scalars, the keys
+    of `eval.results`); with `record` (static) also a dict of per-step records for figures
+    (`eval.jobs.visualize`)."""
+    ecfg = cfg.env()
+    agent = make_agent(cfg.agent, cfg.agent_config(encoder_params is not None))
+    ap = params.agent()
     zero3 = jnp.zeros(3, jnp.float32)
     lay = cfg.layout()
     key_walk, key_label = jax.random.split(key)
-    ws, ag, close, floor, walk_rec = _walkthrough(cfg, params, task, key_walk,
-                                                  "record" if record else "frames")
-    wd, wr, wp = walk_rec[:3]
+    ws, ag, close, floor, walk_rec = _walkthrough(cfg, agent, params, task, key_walk, record)
 
     def unsh_body(carry, _):
-        us, ag, cloud = carry
+        us, ag = carry
         us = E.observed(ecfg, us)
         obs = us.obs
-        ag, a = retrace.retrace_step(ag, E.agent_view(obs), xcfg)
-        k = ag.align[jnp.maximum(ag.u - 1, 0)]
-        kk = jnp.clip(k, 0, wd.shape[0] - 1)
-        cloud = changes.update_diff_cloud(
-            # features of the aligned walkthrough frame, computed here rather than stored for
-            # every frame: (T_w, H, W, F) float32 would be the largest buffer of the episode
-            cloud, wd[kk], features.pixel_features(wr[kk]), wp[kk], obs["depth"],
-            features.pixel_features(obs["rgb"]), obs["pose"], k >= 0, xcfg.intr,
-            params.change_threshold, dcfg)
-        rec = k >= 0
+        ag, a, info = agent.unshuffle_step(ag, obs, ap)
+        aligned = info["aligned_frame"] >= 0
+        rec = aligned
         if record:
-            rec = {"aligned": k >= 0, "frame": k, "pose": obs["pose"], "rgb": obs["rgb"],
-                   "moved_count": cloud.moved.count, "protruding_count": cloud.protruding.count,
-                   "done": us.done}
-        return (E.step(ecfg, us, a, zero3, interactions=False, observe_now=False), ag,
-                cloud), rec
+            rec = {"aligned": aligned, "frame": info["aligned_frame"], "pose": obs.pose,
+                   "rgb": obs.rgb, "moved_count": info["moved_count"],
+                   "protruding_count": info["protruding_count"], "done": us.done}
+        return (E.step(ecfg, us, a, zero3, interactions=False, observe_now=False), ag), rec
 
     us = E.reset(ecfg, task, E.UNSHUFFLE, observe_now=False)
     start_state = E.final_metric_states(ecfg, us)
-    ag = retrace.start_retrace(ag, xcfg)
-    cloud = changes.empty_diff_cloud(dcfg)
-    (us, ag, cloud), unsh_rec = jax.lax.scan(unsh_body, per_room((us, ag, cloud), key), None,
-                                             length=cfg.unshuffle_steps + 1)
+    ag = agent.start_unshuffle(ag)
+    (us, ag), unsh_rec = jax.lax.scan(unsh_body, per_room((us, ag), key), None,
+                                      length=cfg.unshuffle_steps + 1)
     aligned = unsh_rec["aligned"] if record else unsh_rec
     unshuffle_steps = us.steps
 
-    ent_cfg = entities.EntityConfig(max_entities=cfg.max_entities,
-                                    use_encoder=cfg.use_encoder and encoder_params is not None)
-    moved, prot = entities.cloud_entities(cloud, params.dbscan_eps, params.dbscan_min_samples,
-                                          ent_cfg, encoder_params)
-    r2c = jnp.full(moved.valid.shape, -1, jnp.int32)
-    if cfg.agent == "oracle":
-        pick, place, valid = _oracle_goals(cfg, task)
-        matches = valid.sum()
-    else:
-        allowed = None
-        if cfg.agent == "category":
-            km, kp = jax.random.split(key_label)
-            lm = category_labels(cfg, task, moved.centroid, moved.valid, task.goal_qpos,
-                                 params.label_noise, km)
-            lp = category_labels(cfg, task, prot.centroid, prot.valid, task.start_qpos,
-                                 params.label_noise, kp)
-            allowed = (lm[:, None] == lp[None, :]) & (lm[:, None] >= 0)
-        r2c = entities.match_entities(moved, prot, params.match_weights, cfg.match_method,
-                                      params.min_weight, allowed=allowed)
-        ok = (r2c >= 0) & moved.valid
-        # Matched pairs first; then protruding entities left unmatched (an opened drawer or
-        # door shows up as protruding only): the executor tries to pick them up and opens /
-        # closes them when that fails.
-        used = jnp.zeros(prot.valid.shape[0] + 1, bool).at[jnp.where(ok, r2c, -1)].set(True)
-        lone = prot.valid & ~used[:-1]
-        pick = jnp.concatenate([prot.centroid[jnp.maximum(r2c, 0)], prot.centroid])
-        place = jnp.concatenate([moved.centroid, prot.centroid])
-        valid = jnp.concatenate([ok, lone])
-        order = jnp.argsort(~valid, stable=True)[: cfg.max_goals]
-        pick, place, valid = pick[order], place[order], valid[order]
-        matches = ok.sum()
-
+    ag, plan = agent.plan(ag, ap, plan_inputs(cfg, params, task, encoder_params, key_label))
     nav_budget = task.fields["nav_budget"]  # per-object navigation budget of the task
-    ex = executor.init_exec_state(pick, place, valid, xcfg)
     us = us.replace(done=jnp.bool_(False), steps=jnp.int32(0))
 
     def rearr_body(carry, _):
-        us, ag, ex = carry
+        us, ag = carry
         us = E.observed(ecfg, us)
-        ag, ex, a, pt = executor.exec_step(ag, ex, E.agent_view(us.obs), nav_budget, xcfg)
+        ag, a, pt, info = agent.rearrange_step(ag, us.obs, nav_budget)
         rec = None
         if record:
-            rec = {"pose": us.obs["pose"], "rgb": us.obs["rgb"], "action": a, "held": us.held,
-                   "goal": ex.goal, "done": us.done}
-        return (E.step(ecfg, us, a, pt, observe_now=False), ag, ex), rec
+            rec = {"pose": us.obs.pose, "rgb": us.obs.rgb, "action": a, "held": us.held,
+                   "done": us.done, **info}
+        return (E.step(ecfg, us, a, pt, observe_now=False), ag), rec
 
-    (us, ag, ex), rearr_rec = jax.lax.scan(rearr_body, per_room((us, ag, ex), key), None,
-                                           length=cfg.rearrange_steps)
+    (us, ag), rearr_rec = jax.lax.scan(rearr_body, per_room((us, ag), key), None,
+                                       length=cfg.rearrange_steps)
     rearrange_steps = us.steps
     us = E.settle_state(ecfg, us, cfg.settle_steps)
 
@@ -315,39 +302,34 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
         "objects_seen_close": jnp.sum(valid_obj & (close <= params.epsilon_d))
         / jnp.maximum(valid_obj.sum(), 1),
         "objects_seen": jnp.sum(valid_obj & jnp.isfinite(close)) / jnp.maximum(valid_obj.sum(), 1),
-        "entities_moved": moved.valid.sum(), "entities_protruding": prot.valid.sum(),
-        "entities_dropped": moved.dropped + prot.dropped, "matches": matches,
-        "picked": ex.picked, "placed": ex.placed, "opened": ex.opened,
-        "overflow_moved": cloud.moved.overflow + cloud.moved.probe_overflow,
-        "overflow_protruding": cloud.protruding.overflow + cloud.protruding.probe_overflow,
+        **{k: v for k, v in plan.items() if k != "figures"}, **agent.report(ag),
     }
     if not record:
         return out
     goal_c, _ = truth.object_poses(lay, task.goal_qpos)
     start_c, _ = truth.object_poses(lay, task.start_qpos)
     final_c, _ = truth.object_poses(lay, us.qpos)
+    fig = plan["figures"]
     trace = {
-        "walk": dict(walk_rec[3], pose=wp, rgb=wr, depth=wd), "unshuffle": unsh_rec,
-        "rearrange": rearr_rec,
-        "cloud": {"moved_xyz": cloud.moved.xyz, "moved_valid": cloud.moved.valid,
-                  "protruding_xyz": cloud.protruding.xyz,
-                  "protruding_valid": cloud.protruding.valid},
-        "entities": {"moved_centroid": moved.centroid, "moved_valid": moved.valid,
-                     "protruding_centroid": prot.centroid, "protruding_valid": prot.valid,
-                     "match": r2c},
-        "goals": {"pick": pick, "place": place, "valid": valid},
+        "walk": walk_rec, "unshuffle": unsh_rec, "rearrange": rearr_rec,
+        "cloud": {"moved_xyz": fig["moved_xyz"], "moved_valid": fig["moved_points"],
+                  "protruding_xyz": fig["protruding_xyz"],
+                  "protruding_valid": fig["protruding_points"]},
+        "entities": {k: fig[k] for k in ("moved_centroid", "moved_valid", "protruding_centroid",
+                                         "protruding_valid", "match")},
+        "goals": {k: fig[k] for k in ("pick", "place", "valid")},
         "truth": {"goal_centre": goal_c, "start_centre": start_c, "final_centre": final_c,
                   "obj_valid": valid_obj, "room_rects": task.fields["room_rects"],
                   "reachable": task.fields["reachable"]},
-        "final_map": {"observation_distance": ag.map.observation_distance,
-                      "obstacle": ag.map.obstacle},
+        "final_map": agent.final_maps(ag),
     }
     return out, trace
 
 
 def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key):
     """The walkthrough stage alone (for exploration studies): ground-truth diagnostics."""
-    ws, _, close, floor, _ = _walkthrough(cfg, params, task, key, "none")
+    agent = make_agent(cfg.agent, cfg.agent_config(False))
+    ws, _, close, floor, _ = _walkthrough(cfg, agent, params, task, key, False)
     valid = task.fields["obj_valid"]
     seen = jnp.isfinite(close) & valid
     return {"objects_seen_close": jnp.sum(valid & (close <= params.epsilon_d)),

@@ -17,17 +17,9 @@ import time
 
 import jax
 
-from eval.bench.episode import _setup, add_program_options
+from eval.bench.episode import setup
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def add_parser(sub) -> None:
-    p = sub.add_parser("compile", help="trace / lower / compile seconds of the episode program "
-                       "and its size by source function")
-    add_program_options(p)
-    p.add_argument("--top", type=int, default=15, help="source functions listed (default 15)")
-    p.add_argument("--json", default=None, help="also write the record here")
 
 
 def _where(eqn) -> tuple[str, str]:
@@ -67,8 +59,8 @@ def equations_by_function(closed_jaxpr) -> collections.Counter:
 def bench_compile(a) -> dict:
     from eval import episode as EP
 
-    a.episodes, a.reps = a.batch, 1  # _setup's inputs: one batch, the program's shape
-    cfg, params, params_over, enc, host = _setup(a)
+    a.episodes, a.reps = a.batch, 1  # setup's inputs: one batch, the program's shape
+    cfg, params, params_over, enc, host = setup(a)
     _, tasks, keys = host[0]
     prog = EP.episode_program(cfg)
     t0 = time.perf_counter()
@@ -93,14 +85,13 @@ def bench_compile(a) -> dict:
                               for (f, fn), n in counts.most_common(a.top)]}
 
 
-def run(a) -> dict:
-    from eval.errors import UsageError
+def run(a) -> int:
+    """`cavr bench compile` from parsed arguments (`eval.cli.bench_args`): prints the record
+    and, with `--json`, writes it."""
     from eval.jobs.files import write_json_atomic
 
-    if a.top <= 0 or a.batch <= 0:
-        raise UsageError(f"--batch and --top must be positive, got {a.batch} and {a.top}.")
     rec = bench_compile(a)
     print(json.dumps(rec))
     if a.json:
         write_json_atomic(a.json, rec)
-    return rec
+    return 0

@@ -4,8 +4,10 @@
                        [--set k=v ...] [--reps R] [--json F]
     cavr bench sweep --param epsilon_d --values 0.5,1,1.5 [--episodes N] [--batch B] ...
 
+(their arguments: `eval.cli.bench_args`)
+
 Both generate (or read from the cache) N `roomr` episodes of a split, build the program exactly
-as `cavr eval` / the sweep do (`eval.evaluate.episode_config`, `make_params`,
+as `cavr eval` / the sweep do (`eval.config.episode_config`, `make_params`,
 `load_encoder_params`), and for each requested device count put a batch's rooms on a `rooms`
 mesh (`eval.scale.sharding`). Compilation is timed on its own (`.lower(...).compile()`); then one
 batch runs untimed (warm-up) and R repetitions each run all N episodes in batches of B: inputs
@@ -37,44 +39,6 @@ TARGETS = {"episodes_1000_s": 30.0, "compile_s": 60.0, "sweep_13x1000_s": 300.0,
            "bytes_per_room_at_64": 16e6}
 
 
-def add_parsers(sub) -> None:
-    """Adds the `episode` and `sweep` subcommands to `cavr bench`'s subparsers."""
-    e = sub.add_parser("episode", help="episodes/s of the episode program per device count")
-    _common(e)
-    s = sub.add_parser("sweep", help="values x episodes/s of the sweep program")
-    _common(s)
-    s.add_argument("--param", default="epsilon_d", help="traced parameter (default epsilon_d)")
-    s.add_argument("--values", required=True, help="comma-separated values, e.g. 0.5,1,1.5")
-    s.add_argument("--shard", default="rooms", choices=("rooms", "values"),
-                   help="split the rooms (default) or the values over the devices")
-    s.add_argument("--skip-ref", action="store_true",
-                   help="skip the reference (the episode program once per value)")
-
-
-def add_program_options(p) -> None:
-    """The episode program's options (`_setup` reads them): shared with `cavr bench compile`."""
-    p.add_argument("--batch", type=int, default=32, help="rooms per program call (32)")
-    p.add_argument("--preset", default="quick", choices=("quick", "full"))
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, oracle")
-    p.add_argument("--split", default="test")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--data", default=None, help="read this dataset folder instead of generating")
-    p.add_argument("--encoder", default=None, help="encoder checkpoint (default: shipped)")
-
-
-def _common(p) -> None:
-    p.add_argument("--episodes", type=int, default=64, help="episodes per repetition (64)")
-    add_program_options(p)
-    p.add_argument("--devices", default=None, help="comma-separated device counts (default: "
-                   "1, 2, 4, ... up to the local device count)")
-    p.add_argument("--partition", default="auto", choices=("auto", "shard_map"),
-                   help="auto: jit with sharded inputs, as cavr eval runs it (default); "
-                   "shard_map: each device runs its rooms alone (eval.sharding.per_device)")
-    p.add_argument("--reps", type=int, default=3, help="timed repetitions (median; default 3)")
-    p.add_argument("--json", default=None, help="also write the record here")
-
-
 def device_counts(text: str | None) -> list[int]:
     """The requested device counts, checked against the local devices (UsageError)."""
     avail = jax.local_device_count()
@@ -92,27 +56,28 @@ def device_counts(text: str | None) -> list[int]:
     return counts
 
 
-def _setup(a):
+def setup(a):
     """(cfg, params, params_over, enc, host batches) as `cavr eval` would build them."""
     from envs import env as E
     from envs.dataset import DatasetError
-    from eval.jobs import evaluate as ev
+    from eval import config as C
+    from eval import episode as EP
     from eval.jobs.datasets import get_dataset
     from eval.jobs.runner import batches_of, episode_keys
 
     if a.episodes <= 0 or a.batch <= 0 or a.reps <= 0:
         raise UsageError(f"--episodes, --batch and --reps must be positive, got {a.episodes}, "
                          f"{a.batch} and {a.reps}.")
-    if a.agent not in ev.EP.AGENTS:
+    if a.agent not in EP.AGENTS:
         raise UsageError(f"Unknown agent '{a.agent}' for the benchmark; known: "
-                         f"{', '.join(ev.EP.AGENTS)}.")
-    params_over, static_over = ev.parse_sets(a.set)
-    cfg = ev.episode_config(a.agent, "roomr", a.preset, static_over)
+                         f"{', '.join(EP.AGENTS)}.")
+    params_over, static_over = C.parse_sets(a.set)
+    cfg = C.episode_config(a.agent, "roomr", a.preset, static_over)
     enc = None
-    if a.agent in ("cavr", "coverage", "category"):
+    if C.needs_encoder(a.agent):
         from cavr_jax.encoder_io import EncoderCheckpointError
         try:
-            _, enc = ev.load_encoder_params(a.encoder)
+            _, enc = C.load_encoder_params(a.encoder)
         except (EncoderCheckpointError, OSError) as err:
             raise UsageError(f"--encoder '{a.encoder}' cannot be loaded: {err}") from None
     if enc is None:
@@ -127,7 +92,7 @@ def _setup(a):
         pad = rows + [rows[-1]] * (a.batch - len(rows))  # one shape, as in run_batches
         host.append((len(rows), jax.device_get(E.tasks_from_dataset(arrays, pad)),
                      np.asarray(episode_keys(a.seed, arrays["episode_id"][pad]))))
-    return cfg, ev.make_params(params_over), params_over, enc, host
+    return cfg, C.make_params(params_over), params_over, enc, host
 
 
 def _time_runs(compiled, inputs_of, host, reps: int) -> list[float]:
@@ -203,7 +168,7 @@ def bench_episode(a) -> dict:
     counts = device_counts(a.devices)
     for n in counts:
         sharding.check_batch(a.batch, sharding.rooms_mesh(n))
-    cfg, params, params_over, enc, host = _setup(a)
+    cfg, params, params_over, enc, host = setup(a)
     rec = _record(a, "episode", cfg, params_over)
     seen = set()
     for n in counts:
@@ -243,7 +208,7 @@ def bench_sweep(a) -> dict:
             raise UsageError(f"{len(values)} values cannot be split over {n} devices.")
         if a.shard == "rooms":
             sharding.check_batch(a.batch, sharding.rooms_mesh(n))
-    cfg, params, params_over, enc, host = _setup(a)
+    cfg, params, params_over, enc, host = setup(a)
     rec = _record(a, "sweep", cfg, params_over)
     rec.update(param=a.param, values=values, shard=a.shard)
     vals = jnp.asarray(values, jnp.asarray(getattr(params, a.param)).dtype)
@@ -285,12 +250,13 @@ def bench_sweep(a) -> dict:
     return rec
 
 
-def run(a) -> dict:
-    """Runs `cavr bench episode|sweep` from parsed arguments; prints and writes the record."""
+def run(a) -> int:
+    """`cavr bench episode|sweep` (`a.what`) from parsed arguments (`eval.cli.bench_args`):
+    prints the record and, with `--json`, writes it."""
     from eval.jobs.files import write_json_atomic
 
     rec = bench_episode(a) if a.what == "episode" else bench_sweep(a)
     print(json.dumps(rec))
     if a.json:
         write_json_atomic(a.json, rec)
-    return rec
+    return 0

@@ -1,8 +1,11 @@
-"""`cavr bench ...`: benchmarks that print and write JSON (never tests).
+"""`cavr bench render` and `cavr bench step`: benchmarks that print and write JSON (never tests).
 
-`cavr bench episode|sweep ...` time the compiled episode and sweep programs per device count
+Their arguments are in `eval.cli.bench_args`, with the other benchmarks': `cavr bench
+episode|sweep ...` time the compiled episode and sweep programs per device count
 (`eval.bench.episode`); `cavr bench compile ...` times the episode program's trace, lowering
-and compile apart and counts its equations by source function (`eval.bench.compile`).
+and compile apart and counts its equations by source function (`eval.bench.compile`); `cavr
+bench matching` and `cavr bench encoder` are in `eval.bench.matching` and
+`train.bench_encoder`.
 
 `cavr bench render --batch B --resolution R [--json PATH]` renders the `roomr` template (a
 generated scene, rooms differing in configuration and camera pose) with the fused fast path
@@ -16,7 +19,6 @@ import json
 import numpy as np
 
 from envs import dataset as ds
-from eval.cli.args import Parser
 from eval.jobs.files import write_json_atomic
 from envs import template as tp
 from eval.bench import render as bench_render
@@ -42,52 +44,9 @@ def roomr_scene(batch: int, seed: int = 0) -> bench_render.BenchScene:
         capacity=render_capacity("roomr", f["geom_rgba"][None]))
 
 
-def main(argv) -> int:
-
-    p = Parser(prog="cavr bench")
-    sub = p.add_subparsers(dest="what", required=True)
-    r = sub.add_parser("render", help="frames/s of the fast path and the mjx.ray reference")
-    r.add_argument("--batch", type=int, default=64)
-    r.add_argument("--resolution", type=int, default=64)
-    r.add_argument("--reps", type=int, default=5)
-    r.add_argument("--chunks", default="1",
-                   help="comma-separated fast-path chunk sizes (candidate geoms per scan step; "
-                        "none = a whole type at once; pallas = the experimental one-kernel "
-                        "search with tile culling, pallas-nocull without, pallas-t8 on 8x8 "
-                        "tiles, pallas-shade search and shading in one kernel), each timed "
-                        "with and without the scene's render capacity (the Pallas variants "
-                        "with it only)")
-    r.add_argument("--skip-ref", action="store_true")
-    r.add_argument("--phases", action="store_true",
-                   help="instead: time the nearest-hit search and the whole render apart "
-                        "(first --chunks value, with the render capacity), with XLA's cost "
-                        "analysis")
-    r.add_argument("--json", default=None, help="also write the record here")
-    t = sub.add_parser("step", help="room-steps/s of the env step, fast path and reference")
-    t.add_argument("--batch", type=int, default=64)
-    t.add_argument("--resolution", type=int, default=64)
-    t.add_argument("--reps", type=int, default=5)
-    t.add_argument("--skip-ref", action="store_true")
-    t.add_argument("--parts", action="store_true",
-                   help="also time the default step's parts apart: the observation's "
-                        "render alone, the step without its render, and the "
-                        "navigation-only step without its render")
-    t.add_argument("--json", default=None, help="also write the record here")
-    from eval.bench import compile as bench_compile
-    from eval.bench import episode as bench_episode
-    bench_episode.add_parsers(sub)
-    bench_compile.add_parser(sub)
-    a = p.parse_args(argv)
-    if a.what in ("episode", "sweep"):
-        bench_episode.run(a)
-        return 0
-    if a.what == "compile":
-        bench_compile.run(a)
-        return 0
-    if a.batch <= 0 or a.resolution <= 0:
-        from eval.errors import UsageError
-        raise UsageError(f"--batch and --resolution must be positive, got {a.batch} and "
-                         f"{a.resolution}.")
+def run(a) -> int:
+    """`cavr bench render` and `cavr bench step` (`a.what`) from parsed arguments
+    (`eval.cli.bench_args`): prints the record and, with `--json`, writes it."""
     if a.what == "step":
         rec = bench_step(a.batch, a.resolution, a.reps, a.skip_ref, a.parts)
     else:

@@ -7,16 +7,14 @@ mean relative gap, and the time per batch (the first call, which compiles, apart
 
 Usage::
 
-    python -m eval.bench.matching --problems 500 --size 8 --json out.json
-    python -m eval.bench.matching --problems 200 --size 4 8 16
+    cavr bench matching --problems 500 --size 8 --json out.json
+    cavr bench matching --problems 200 --size 4 8 16
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
-import sys
 import time
 
 import jax
@@ -150,22 +148,9 @@ def _table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point; returns the exit status."""
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--problems", type=int, default=500, help="problems per configuration")
-    p.add_argument(
-        "--size",
-        type=int,
-        nargs="+",
-        default=[4, 8, 16],
-        help="sizes n: shapes n x n, n/2 x n and n x n/2 are run",
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--tol", type=float, default=1e-5, help="optimum if |total - scipy| <= tol")
-    p.add_argument("--json", default=None, help="write the records here (atomically)")
-    args = p.parse_args(argv)
-
+def run(args) -> int:
+    """`cavr bench matching` from parsed arguments (`eval.cli.bench_args`): prints the table
+    and, with `--json`, writes the records."""
     records = bench(args.problems, args.size, args.seed, args.tol)
     print(
         f"jax {jax.__version__} on {jax.devices()[0].platform}; {args.problems} problems "
@@ -173,8 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(_table(records))
     if args.json:
+        options = {k: getattr(args, k) for k in ("problems", "size", "seed", "tol", "json")}
         payload = {
-            "args": vars(args),
+            "args": options,
             "backend": jax.devices()[0].platform,
             "jax": jax.__version__,
             "records": records,
@@ -182,7 +168,3 @@ def main(argv: list[str] | None = None) -> int:
         write_bytes_atomic(args.json, (json.dumps(payload, indent=1) + "\n").encode())
         print(f"wrote {args.json}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,13 +1,24 @@
-"""The `cavr` console script: parses arguments and delegates; user mistakes get one sentence."""
+"""The `cavr` console script: one parser for every command, one dispatch; user mistakes get one
+sentence.
+
+`build_parser()` builds the whole tree (`eval.cli.bench_args` adds `cavr bench NAME`). Every
+leaf names its handler, "module:function", which `main` imports only when the command runs
+(`cavr --help` and `cavr merge` import no JAX) and calls with the parsed arguments; it returns
+the exit status. Bad arguments, datasets, encoder checkpoints, training run folders and files
+are printed as one sentence after the command's name, with exit status 2; anything else is a
+bug and propagates."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
-import re
 import sys
 
-from eval.cli.args import Parser, UsageError, positive_int
+from eval.cli.args import Parser, UsageError, int_at_least, positive_int
+from eval.cli.bench_args import ENCODER_BATCH, add_bench
+
+TRAIN_EPOCHS = 100  # train.train_encoder.DEFAULT_EPOCHS (tests/test_train.py checks they agree)
 
 
 def _add_dataset_args(p, episodes_default=None):
@@ -41,10 +52,17 @@ def _add_eval_args(e, out_default, agent=True):
                    "the most devices that divide --batch)")
 
 
+def _leaf(parser, handler: str) -> None:
+    """Marks `parser` as a command run by `handler` ("module:function", imported only when
+    the command runs, so that building the parser imports no JAX)."""
+    parser.set_defaults(handler=handler, prog=parser.prog)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The whole `cavr` command tree; every leaf names its handler."""
     parser = Parser(prog="cavr", description="cavr-jax: batched two-phase room "
                                      "rearrangement (simulator, CAVR agent, evaluation).")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     g = sub.add_parser("generate", help="generate a dataset split into a folder")
     _add_dataset_args(g)
@@ -53,14 +71,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="processes (default: all cores for large splits)")
     g.add_argument("--physics", default="c", help="settling engine: c (MuJoCo's mj_step per "
                    "configuration, default) or mjx (batched mjx.step, one program per scene)")
+    _leaf(g, "eval.jobs.commands:generate")
 
     s = sub.add_parser("dataset-stats", help="task-distribution statistics of a split")
     _add_dataset_args(s, episodes_default=None)
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    _leaf(s, "eval.jobs.commands:dataset_stats")
 
     e = sub.add_parser("eval", help="evaluate an agent on a split (RoomR metrics)")
     _add_eval_args(e, "runs/eval")
+    _leaf(e, "eval.jobs.evaluate:run")
 
     w = sub.add_parser("sweep", help="one traced agent parameter over several values, as one "
                        "vectorised program (sweep.csv, sweep.png)")
@@ -68,17 +89,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "dbscan_min_samples, min_weight, label_noise or match_weights")
     w.add_argument("--values", required=True, help="comma-separated values, e.g. 1,1.5,2,3")
     _add_eval_args(w, "runs/sweep")
+    _leaf(w, "eval.jobs.sweep:run")
 
     b = sub.add_parser("ablate", help="exploration x matching-weight ablation (the paper's "
                        "Table 3) on the same episodes; ablation.md")
     _add_eval_args(b, "runs/ablate", agent=False)
+    _leaf(b, "eval.jobs.ablate:run")
 
-    sub.add_parser("bench", help="benchmarks: cavr bench {render,step,episode,sweep,encoder} "
-                   "... --json F")
-    sub.add_parser("merge", help="merge per-host run folders by episode id: cavr merge --out "
-                   "DIR FOLDER ...")
-    sub.add_parser("train-encoder", help="train the PointNet++ encoder: cavr train-encoder "
-                   "--out DIR [--pairs N] [--epochs E] [--seed S]")
     v = sub.add_parser("visualize", help="figures and a video of one episode (walkthrough "
                        "map, diff-cloud, matched goals)")
     v.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
@@ -94,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--data", default=None, help="read this dataset folder instead of generating")
     v.add_argument("--no-video", action="store_true", help="PNG figures only")
     v.add_argument("--out", required=True, help="output folder")
+    _leaf(v, "eval.jobs.visualize:run")
 
     r = sub.add_parser("render", help="render one episode's start view and write what checks it")
     r.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
@@ -105,6 +123,34 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     r.add_argument("--data", default=None, help="read this dataset folder instead of generating")
     r.add_argument("--out", required=True, help="output folder")
+    _leaf(r, "eval.jobs.render:run")
+
+    m = sub.add_parser("merge", help="merge per-host run folders by episode id (docs/SCALING.md)",
+                       description="Merge per-host run folders' partial files by episode id "
+                       "into --out; `cavr eval` with the same arguments on --out then only "
+                       "assembles the results.")
+    m.add_argument("--out", required=True, help="merged run folder")
+    m.add_argument("folders", nargs="+", help="per-host run folders")
+    m.add_argument("--name", default="batch", help="partial file prefix (default batch)")
+    _leaf(m, "eval.scale.multihost:run")
+
+    t = sub.add_parser("train-encoder", help="train the PointNet++ encoder on contrastive "
+                       "partial-view pairs",
+                       description="Train the PointNet++ geometric encoder on contrastive pairs.")
+    t.add_argument("--out", required=True, help="run folder (resumes if it holds one)")
+    t.add_argument("--pairs", type=int_at_least("--pairs", 100), default=77000,
+                   help="pairs in all, train and test (default 77000)")
+    t.add_argument("--epochs", type=int_at_least("--epochs", 1), default=TRAIN_EPOCHS,
+                   help=f"epochs in all (default {TRAIN_EPOCHS})")
+    t.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
+    t.add_argument("--batch-size", type=int_at_least("--batch-size", 1), default=ENCODER_BATCH,
+                   help=f"pairs per step (default {ENCODER_BATCH})")
+    t.add_argument("--encoder-config", default=None,
+                   help="JSON of an EncoderConfig (default: the default network)")
+    t.add_argument("--quiet", action="store_true", help="no progress bars")
+    _leaf(t, "train.train_encoder:run")
+
+    add_bench(sub, _leaf)
     return parser
 
 
@@ -131,65 +177,54 @@ def enable_compile_cache() -> None:
             jax.config.update(name, value)
 
 
+# Errors a command reports in one sentence (exit code 2), by module and class name: a module
+# not imported yet cannot have raised its error, so none is imported here just to check.
+_USER_ERRORS = (("envs.dataset", "DatasetError"), ("cavr_jax.encoder_io", "EncoderCheckpointError"),
+                ("train.run_files", "RunError"))
+
+
+def _user_message(err: BaseException) -> str | None:
+    """The one sentence for a user's mistake, or None for a bug (which propagates)."""
+    if isinstance(err, UsageError):
+        return str(err)
+    if isinstance(err, OSError):
+        return f"{err.strerror}: '{err.filename}'."
+    for module, name in _USER_ERRORS:
+        cls = getattr(sys.modules.get(module), name, None)
+        if cls is not None and isinstance(err, cls):
+            return str(err)
+    return None
+
+
+def _handler(spec: str):
+    module, _, function = spec.partition(":")
+    return getattr(importlib.import_module(module), function)
+
+
 def main(argv=None) -> int:
+    """Runs one `cavr` command; returns its exit status (2, after one sentence on stderr, for
+    a bad argument, dataset, encoder checkpoint, training run folder or file)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     enable_compile_cache()
-    if argv[:1] == ["train-encoder"]:
-        from train import train_encoder
-        return train_encoder.main(argv[1:])
-    if argv[:2] == ["bench", "encoder"]:
-        from train import bench_encoder
-        return bench_encoder.main(argv[2:])
-    if argv[:1] == ["merge"]:
-        from eval.scale import multihost
-        return multihost.main(argv)
-    if argv[:1] == ["bench"]:
-        from eval.bench import main as bench
-        try:
-            return bench.main(argv[1:])
-        except UsageError as err:
-            print(f"cavr bench: {err}", file=sys.stderr)
-            return 2
-    parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = build_parser().parse_args(argv)
     except UsageError as err:
         print(f"{getattr(err, 'prog', 'cavr')}: {err}", file=sys.stderr)
         return 2
+    except SystemExit as done:  # --help
+        return done.code if isinstance(done.code, int) else 0
     try:
-        if args.command == "generate":
-            from eval.jobs import commands
-            return commands.generate(args)
-        if args.command == "dataset-stats":
-            from eval.jobs import commands
-            return commands.dataset_stats(args)
         if args.command == "eval":
             from eval.scale import multihost
             multihost.initialize_from_env()  # before anything touches a JAX backend
-            from eval.jobs import evaluate
-            return evaluate.run(args)
-        if args.command == "sweep":
-            from eval.jobs import sweep
-            return sweep.run(args)
-        if args.command == "ablate":
-            from eval.jobs import ablate
-            return ablate.run(args)
-        if args.command == "visualize":
-            from eval.jobs import visualize
-            return visualize.run(args)
-        if args.command == "render":
-            from eval.jobs import render as render_cmd
-            return render_cmd.run(args)
-    except (UsageError, ValueError, OSError) as err:
-        from cavr_jax.encoder_io import EncoderCheckpointError
-        from envs.dataset import DatasetError
-        if not isinstance(err, (UsageError, DatasetError, EncoderCheckpointError, OSError)):
+        status = _handler(args.handler)(args)
+    except (ValueError, OSError) as err:
+        msg = _user_message(err)
+        if msg is None:
             raise
-        msg = str(err) if not isinstance(err, OSError) else f"{err.strerror}: '{err.filename}'."
-        print(f"cavr {args.command}: {msg}", file=sys.stderr)
+        print(f"{args.prog}: {msg}", file=sys.stderr)
         return 2
-    parser.error(f"unknown command {args.command}")
-    return 2
+    return 0 if status is None else int(status)
 
 
 if __name__ == "__main__":

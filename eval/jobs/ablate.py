@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from eval import episode as EP
+from eval import results as R
 from eval.jobs import evaluate as EV
 from eval.scale import sharding
 from eval.jobs import sweep as SW
@@ -39,7 +40,7 @@ def markdown(table: list[dict], n: int) -> str:
     head = ("| exploration | matching weights | Success | Fixed Strict | Energy Remaining | "
             "Misplaced |\n|---|---|---|---|---|---|\n")
     body = "".join(f"| {r['exploration']} | {r['matching']} | "
-                   + " | ".join(_fmt(r["metrics"][f"unshuffle/{k}"]) for k in EV.METRIC_KEYS)
+                   + " | ".join(_fmt(r["metrics"][f"unshuffle/{k}"]) for k in R.TABLE_KEYS)
                    + " |\n" for r in table)
     return (head + body + f"\n{n} episodes per row, the same episodes in every row; "
             "mean [95% confidence interval].\n")
@@ -73,13 +74,13 @@ def run(args) -> int:
         for w in WEIGHTS:
             sel = [r for r in mine if r["match_weights"] == w]
             table.append({"exploration": EXPLORATION[agent], "matching": EP.MATCH_MODES[w],
-                          "metrics": EV.summarize(sel)})
+                          "metrics": R.summarize(sel)})
     for r in rows:
         r["match_weights"] = EP.MATCH_MODES[r["match_weights"]]
     write_csv_atomic(os.path.join(args.out, "episodes.csv"), rows,
-                     ("exploration", "match_weights") + EV.EPISODE_COLUMNS)
+                     ("exploration", "match_weights") + R.COLUMNS)
     flat = [{"exploration": t["exploration"], "matching": t["matching"],
-             **{f"{k}_{s}": v for k in EV.METRIC_KEYS
+             **{f"{k}_{s}": v for k in R.TABLE_KEYS
                 for s, v in zip(("mean", "ci95_low", "ci95_high"),
                                 [t["metrics"][f"unshuffle/{k}"]["mean"]]
                                 + list(t["metrics"][f"unshuffle/{k}"]["ci95"] or (None, None)))}}

@@ -14,6 +14,7 @@ import glob
 import io
 import json
 import os
+import sys
 import time
 from typing import Callable
 
@@ -57,6 +58,34 @@ def batches_of(n: int, batch: int) -> list[list[int]]:
     return [list(range(s, min(s + batch, n))) for s in range(0, n, batch)]
 
 
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"  # the event JAX records for a cache load
+
+
+def _compile(program, inputs, desc: str):
+    """`program.lower(*inputs).compile()`, saying on stderr what it is doing (the first
+    compile takes tens of seconds on a CPU) and how long it took, and whether it came from
+    JAX's persistent compilation cache (`eval.cli.main.enable_compile_cache`)."""
+    cache = bool(jax.config.jax_compilation_cache_dir)
+    note = ("slow the first time on this machine with these settings; cached afterwards"
+            if cache else "the compilation cache is off: slow every time")
+    tqdm.write(f"{desc}: compiling the episode program ({note}) ...", file=sys.stderr)
+    hits = []
+
+    def listen(event, **_):
+        if event == _CACHE_HIT:
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(listen)
+    t0 = time.perf_counter()
+    try:
+        compiled = program.lower(*inputs).compile()
+    finally:
+        jax.monitoring.unregister_event_listener(listen)
+    how = "loaded from the compilation cache" if hits else "compiled"
+    tqdm.write(f"{desc}: {how} in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return compiled
+
+
 def run_batches(program: Callable, params, arrays: dict, n: int, batch: int, seed: int,
                 enc_params, part_dir: str, rows_fn: Callable, desc: str, name: str = "batch",
                 place: Callable | None = None, batch_ids=None) -> dict:
@@ -85,7 +114,7 @@ def run_batches(program: Callable, params, arrays: dict, n: int, batch: int, see
         inputs = place((params, tasks, enc_params, keys))
         if compiled is None:
             t0 = time.perf_counter()
-            compiled = program.lower(*inputs).compile() if hasattr(program, "lower") else program
+            compiled = _compile(program, inputs, desc) if hasattr(program, "lower") else program
             compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(*inputs))

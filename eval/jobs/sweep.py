@@ -18,13 +18,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval import episode as EP
+from eval import config as C
+from eval import results as R
 from eval.jobs import evaluate as EV
 from eval.scale import sharding
 from eval.errors import UsageError
 from eval.jobs.files import write_bytes_atomic, write_json_atomic
-from eval.jobs.runner import collect_rows, mean_ci, run_batches, write_csv_atomic
+from eval.jobs.runner import collect_rows, run_batches, write_csv_atomic
 
-SWEEP_METRICS = EV.METRIC_KEYS + ("objects_seen_close", "coverage")
+SWEEP_METRICS = R.TABLE_KEYS + ("objects_seen_close", "coverage")
 LABELS = {"success": "Success", "fixed_strict": "Fixed Strict",
           "energy_remaining": "Energy Remaining", "misplaced": "Misplaced",
           "objects_seen_close": "objects seen within epsilon_d", "coverage": "floor coverage"}
@@ -37,7 +39,7 @@ def parse_values(param: str, text: str) -> list:
     items = [t for t in text.split(",") if t.strip()]
     if not items:
         raise UsageError(f"--values needs a comma-separated list of values, got '{text}'.")
-    values = [EV.parse_param_value(param, t, "--values") for t in items]
+    values = [C.parse_param_value(param, t, "--values") for t in items]
     if len(set(values)) != len(values):
         raise UsageError(f"--values lists a value twice: '{text}'.")
     return values
@@ -60,7 +62,7 @@ def packed_sweep_program(cfg: EP.EpisodeConfig, param: str, mesh=None):
 def sweep_rows(arrays, param, values, rows, out) -> list[dict]:
     res = []
     for i, v in enumerate(values):
-        for r in EV.episode_rows(arrays, rows, {k: a[i] for k, a in out.items()}):
+        for r in R.episode_rows(arrays, rows, {k: a[i] for k, a in out.items()}):
             res.append(dict(r, **{param: v}))
     return res
 
@@ -71,9 +73,9 @@ def summary_rows(param: str, values, rows: list[dict]) -> list[dict]:
         sel = [r for r in rows if r[param] == v]
         row = {param: value_label(param, v), "episodes": len(sel)}
         for k in SWEEP_METRICS:
-            hi = EV.METRIC_UPPER.get(k, 1.0)
-            m68 = mean_ci([r[k] for r in sel], 0.0, hi, z=Z68, key="ci68")
-            m95 = mean_ci([r[k] for r in sel], 0.0, hi)
+            lo, hi = R.BY_NAME[k].bounds
+            m68 = R.mean_ci([r[k] for r in sel], lo, hi, z=Z68, key="ci68")
+            m95 = R.mean_ci([r[k] for r in sel], lo, hi)
             row[k] = m68["mean"]
             row[f"{k}_ci68_low"], row[f"{k}_ci68_high"] = m68["ci68"] or (None, None)
             row[f"{k}_ci95_low"], row[f"{k}_ci95_high"] = m95["ci95"] or (None, None)
@@ -131,14 +133,14 @@ def run(args) -> int:
     rows = sorted(collect_rows(part_dir), key=lambda r: (values.index(r[args.param]),
                                                          r["episode_id"]))
     write_csv_atomic(os.path.join(args.out, "sweep_episodes.csv"), rows,
-                     (args.param,) + EV.EPISODE_COLUMNS)
+                     (args.param,) + R.COLUMNS)
     summary = summary_rows(args.param, values, rows)
     cols = [args.param, "episodes"] + [c for k in SWEEP_METRICS for c in
                                        (k, f"{k}_ci68_low", f"{k}_ci68_high", f"{k}_ci95_low",
                                         f"{k}_ci95_high")]
     write_csv_atomic(os.path.join(args.out, "sweep.csv"), summary, cols)
     metrics = {"sweep/param": args.param, "sweep/values": values,
-               "sweep/by_value": {value_label(args.param, v): EV.summarize(
+               "sweep/by_value": {value_label(args.param, v): R.summarize(
                    [r for r in rows if r[args.param] == v]) for v in values},
                "eval/episodes": n, "eval/value_episodes": len(rows),
                "eval/value_episodes_per_s": (timing["episodes_run"] * len(values) / timing["run_s"]
@@ -151,8 +153,8 @@ def run(args) -> int:
          f"{args.agent} on {args.dataset}/{args.split}, {n} episodes per value")
     print(f"sweep of {args.param} ({args.agent}, {args.dataset}/{args.split}, {n} episodes per "
           f"value) -> {args.out}")
-    print(f"  {args.param:>12s} " + " ".join(f"{k[:16]:>16s}" for k in EV.METRIC_KEYS))
+    print(f"  {args.param:>12s} " + " ".join(f"{k[:16]:>16s}" for k in R.TABLE_KEYS))
     for r in summary:
         print(f"  {r[args.param]:>12s} " + " ".join(
-            f"{(float('nan') if r[k] is None else r[k]):16.3f}" for k in EV.METRIC_KEYS))
+            f"{(float('nan') if r[k] is None else r[k]):16.3f}" for k in R.TABLE_KEYS))
     return 0

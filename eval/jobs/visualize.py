@@ -290,26 +290,27 @@ def _load_task(args):
 
 def run(args) -> int:
     from eval import episode as EP
-    from eval.jobs import evaluate as EV
+    from eval import config as C
     from eval.jobs.datasets import check_writable
 
-    if args.agent not in EP.AGENTS:
-        raise UsageError(f"Unknown agent '{args.agent}'; known: {', '.join(EP.AGENTS)}.")
+    shown = tuple(a for a in EP.AGENTS if a != "null")  # the null agent makes no figures
+    if args.agent not in shown:
+        raise UsageError(f"Unknown agent '{args.agent}' for figures; known: {', '.join(shown)}.")
     from envs.dataset import check_request
 
     total = check_request(args.dataset, args.split, None)  # unknown dataset or split
     if args.data is None and not 0 <= args.episode < total:
         raise UsageError(f"--episode must be between 0 and {total - 1} for "
                          f"{args.dataset}/{args.split}, got {args.episode}.")
-    params_over, static_over = EV.parse_sets(args.set)
-    cfg = EV.episode_config(args.agent, args.dataset, args.preset, static_over)
+    params_over, static_over = C.parse_sets(args.set)
+    cfg = C.episode_config(args.agent, args.dataset, args.preset, static_over)
     check_writable(args.out)
     print(f"visualize: {args.agent} agent, {args.dataset}/{args.split} episode {args.episode}",
           flush=True)
     task, key = _load_task(args)
     enc_params = None
     if args.agent in ("cavr", "coverage", "category"):
-        _, enc_params = EV.load_encoder_params(args.encoder)
+        _, enc_params = C.load_encoder_params(args.encoder)
     if enc_params is None:
         cfg = dataclasses.replace(cfg, use_encoder=False)
     import jax
@@ -317,7 +318,7 @@ def run(args) -> int:
     print("visualize: compiling and running the recorded episode program (about a minute "
           "on a CPU) ...", flush=True)
     t0 = time.perf_counter()
-    out, trace = EP.record_program(cfg)(EV.make_params(params_over), task, enc_params, key)
+    out, trace = EP.record_program(cfg)(C.make_params(params_over), task, enc_params, key)
     out, trace = jax.device_get(jax.block_until_ready((out, trace)))
     trace = jax.tree.map(np.asarray, trace)
     print(f"visualize: episode ran in {time.perf_counter() - t0:.1f} s (success "

@@ -27,7 +27,7 @@ import os
 import re
 import sys
 
-from eval.cli.args import Parser, UsageError
+from eval.errors import UsageError
 
 ENV_VARS = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
 AUTO_VAR = "CAVR_DISTRIBUTED"  # =1: let jax.distributed detect SLURM, Open MPI, ...
@@ -198,24 +198,8 @@ def merge_runs(folders, out: str, name: str = "batch") -> dict:
             "episodes": len(by_episode)}
 
 
-def main(argv=None) -> int:
-    p = Parser(prog="cavr",
-                                description="merge per-host run folders by episode id")
-    sub = p.add_subparsers(dest="what", required=True)
-    m = sub.add_parser("merge", help="merge run folders' partial files into --out")
-    m.add_argument("--out", required=True, help="merged run folder")
-    m.add_argument("folders", nargs="+", help="per-host run folders")
-    m.add_argument("--name", default="batch", help="partial file prefix (default batch)")
-    a = p.parse_args(argv)
-    try:
-        summary = merge_runs(a.folders, a.out, a.name)
-    except (UsageError, OSError) as err:
-        msg = str(err) if isinstance(err, UsageError) else f"{err.strerror}: '{err.filename}'."
-        print(f"cavr merge: {msg}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary))
+def run(args) -> int:
+    """`cavr merge` from parsed arguments (`eval.cli.main`): merges and prints the summary;
+    UsageError / OSError for folders that cannot be merged."""
+    print(json.dumps(merge_runs(args.folders, args.out, args.name)))
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

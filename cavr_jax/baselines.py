@@ -1,0 +1,86 @@
+"""The baselines, agents of the CAVR agent's shape (`cavr_jax.agent`):
+
+- `coverage`: CAVR with the coverage walkthrough (TIDEE-style random unseen cells), the
+  paper's exploration ablation (`CAVRAgent(walk_policy="coverage")`, see `cavr_jax.registry`);
+- `CategoryAgent`: CAVR whose matching is restricted to pairs of the same category label,
+  labels handed over by the episode (`PlanInputs.labels`: a stand-in for a detector);
+- `OracleAgent`: CAVR's exploration and executor, with the true changes as goals
+  (`PlanInputs.truth_goals`): the executor's ceiling;
+- `NullAgent`: RoomR's do-nothing baseline (`DONE` at every step, no goals).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+from cavr_jax import actions as A
+from cavr_jax.agent import AgentConfig, CAVRAgent, PlanInputs
+
+
+@dataclasses.dataclass(frozen=True)
+class CategoryAgent(CAVRAgent):
+    """CAVR, but only same-label pairs match (labels from `PlanInputs.labels`)."""
+
+    def allowed(self, moved, prot, inputs: PlanInputs):
+        lm = inputs.labels(moved.centroid, moved.valid, 0)
+        lp = inputs.labels(prot.centroid, prot.valid, 1)
+        return (lm[:, None] == lp[None, :]) & (lm[:, None] >= 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleAgent(CAVRAgent):
+    """CAVR's exploration and executor with the true changes as goals."""
+
+    def goals(self, moved, prot, params, inputs: PlanInputs):
+        pick, place, valid = inputs.truth_goals
+        return pick, place, valid, valid.sum(), jnp.full(moved.valid.shape, -1, jnp.int32)
+
+
+class NullState(NamedTuple):
+    steps: Array  # () int32, steps seen (nothing else to remember)
+
+
+@dataclasses.dataclass(frozen=True)
+class NullAgent:
+    """RoomR's do-nothing baseline: the room ends as shuffled."""
+
+    cfg: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+
+    def init(self, key: Array) -> NullState:
+        del key
+        return NullState(jnp.int32(0))
+
+    def _done(self, state: NullState):
+        return NullState(state.steps + 1), jnp.int32(A.DONE)
+
+    def walkthrough_step(self, state, obs, params, budget=None):
+        state, action = self._done(state)
+        return state, action, {}
+
+    def start_unshuffle(self, state):
+        return state
+
+    def unshuffle_step(self, state, obs, params):
+        state, action = self._done(state)
+        return state, action, {"aligned_frame": jnp.int32(-1)}
+
+    def plan(self, state, params, inputs: PlanInputs = PlanInputs()):
+        zero = jnp.int32(0)
+        return state, {"entities_moved": zero, "entities_protruding": zero,
+                       "entities_dropped": zero, "matches": zero, "overflow_moved": zero,
+                       "overflow_protruding": zero}
+
+    def rearrange_step(self, state, obs, nav_budget):
+        state, action = self._done(state)
+        return state, action, jnp.zeros(3, jnp.float32), {}
+
+    def report(self, state) -> dict:
+        zero = jnp.int32(0)
+        return {"picked": zero, "placed": zero, "opened": zero}
+
+
+__all__ = ["CategoryAgent", "NullAgent", "OracleAgent"]
