@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from cavr_jax.atomic import write_json_atomic
 from cavr_jax.pointnet2 import EncoderConfig, Params, abstract_params, init_encoder
 
 __all__ = [
@@ -49,19 +50,6 @@ ENCODER_SUBDIR = "encoder"
 
 class EncoderCheckpointError(ValueError):
     """An encoder checkpoint is missing, incomplete, corrupted or does not fit its config."""
-
-
-def _write_json(path: Path, data: Any) -> None:
-    """Writes ``data`` as JSON to a temporary name beside ``path``, then renames it."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_encoder(
@@ -101,9 +89,9 @@ def save_encoder(
         os.replace(staging / CHECKPOINT_DIR, final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    _write_json(directory / CONFIG_FILE, config.to_dict())
+    write_json_atomic(directory / CONFIG_FILE, config.to_dict())
     if metrics is not None:
-        _write_json(directory / METRICS_FILE, metrics)
+        write_json_atomic(directory / METRICS_FILE, metrics)
     return directory
 
 

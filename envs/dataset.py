@@ -9,12 +9,13 @@ arrays are stored once per scene; episode arrays carry a `scene_index`.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import hashlib
 import io
 import json
 import multiprocessing
 import os
-import socket
+import sys
 import zipfile
 
 import numpy as np
@@ -154,6 +155,85 @@ def _work(args):
     return generate_scene_episodes(*args)
 
 
+# The environment of the generation worker processes: JAX on the CPU only, and no GPU memory
+# taken (on a GPU machine each worker would otherwise initialise JAX on the GPU and ask for
+# most of its memory: CUDA_ERROR_OUT_OF_MEMORY, BrokenProcessPool).
+WORKER_ENV = {"JAX_PLATFORMS": "cpu", "XLA_PYTHON_CLIENT_PREALLOCATE": "false",
+              "CUDA_VISIBLE_DEVICES": ""}
+
+
+@contextlib.contextmanager
+def _environ(values: dict):
+    """Sets environment variables for the block, then restores them (or removes them)."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _cpu_worker_init():
+    """Pool initializer: a check, and a fallback; `map_cpu_workers` sets the environment.
+
+    A spawned child imports the parent's main module and then this one before the
+    initializer runs, and importing this module already initialises JAX's backends
+    (`envs.metrics` builds jnp constants at import), so only the environment the child was
+    started with can keep it off the GPU. Should jax have been imported without backends,
+    the platform is switched here; should a backend other than the CPU be up, this fails
+    with a clear message rather than the GPU running out of memory.
+    """
+    os.environ.update(WORKER_ENV)
+    jax = sys.modules.get("jax")
+    if jax is None or jax.config.jax_platforms == WORKER_ENV["JAX_PLATFORMS"]:
+        return
+    from jax._src import xla_bridge
+
+    if not xla_bridge.backends_are_initialized():
+        jax.config.update("jax_platforms", WORKER_ENV["JAX_PLATFORMS"])
+    elif jax.default_backend() != "cpu":
+        raise RuntimeError(f"generation worker started with JAX on {jax.default_backend()}, "
+                           "not the CPU")
+
+
+def worker_report(_=None) -> dict:
+    """What a generation worker runs with: its pid, the environment and JAX's backend."""
+    import jax
+
+    return {"pid": os.getpid(), "env": {k: os.environ.get(k) for k in WORKER_ENV},
+            "jax_platforms": jax.config.jax_platforms, "backend": jax.default_backend(),
+            "platforms": sorted({d.platform for d in jax.devices()})}
+
+
+def map_cpu_workers(fn, items, workers: int):
+    """Yields `fn(item)` for each item, in order, computed by `workers` spawned processes
+    that run JAX on the CPU only (`WORKER_ENV`).
+
+    The variables are set in this process's environment while the pool is created and every
+    item is submitted (a spawn-context pool starts its processes on submission, and a child
+    inherits the environment it was started with, so it has them before it imports
+    anything), then restored: this process's own JAX backend is not affected.
+    """
+    ctx = multiprocessing.get_context("spawn")
+    items = list(items)
+    with _environ(WORKER_ENV):
+        pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_cpu_worker_init)
+        try:
+            futures = [pool.submit(fn, it) for it in items]
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    try:
+        for fut in futures:
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def generate(family: str, split: str, episodes: int | None = None, seed: int = 0,
              workers: int | None = None, progress=None, physics: str = "c"
              ) -> tuple[dict, dict]:
@@ -168,14 +248,12 @@ def generate(family: str, split: str, episodes: int | None = None, seed: int = 0
     workers = workers or (min(os.cpu_count() or 1, len(jobs)) if len(jobs) >= 4 else 1)
     if physics == "mjx":
         workers = 1  # one process owns the accelerator; the batch is the parallelism
-    if workers > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            results = []
-            for r in pool.map(_work, jobs):
-                results.append(r)
-                if progress:
-                    progress(len(r[1]))
+    if workers > 1:  # processes that keep off the accelerator (see `map_cpu_workers`)
+        results = []
+        for r in map_cpu_workers(_work, jobs, workers):
+            results.append(r)
+            if progress:
+                progress(len(r[1]))
     else:
         results = []
         for j in jobs:
@@ -217,20 +295,15 @@ def _npz_bytes(arrays: dict) -> bytes:
     return buf.getvalue()
 
 
-def write(out_dir: str, arrays: dict, manifest: dict) -> None:
-    """Writes a dataset folder atomically (temporary names, then rename)."""
-    os.makedirs(out_dir, exist_ok=True)
+def dataset_files(arrays: dict, manifest: dict) -> list[tuple[str, bytes]]:
+    """The files of a dataset folder, in the order to write them: `episodes.npz` (no pickled
+    objects) and `manifest.json` (with the npz's SHA-256, which `load` checks). The caller
+    writes them atomically (`eval.jobs.datasets.write_dataset`)."""
     data = _npz_bytes(arrays)
     manifest = dict(manifest, npz_sha256=hashlib.sha256(data).hexdigest(),
                     keys=sorted(arrays))
-    for name, payload in (("episodes.npz", data),
-                          ("manifest.json", (json.dumps(manifest, indent=2, sort_keys=True)
-                                             + "\n").encode())):
-        # unique per host and process: several processes may fill one cache entry at once
-        tmp = os.path.join(out_dir, f".{name}.{socket.gethostname()}-{os.getpid()}.tmp")
-        with open(tmp, "wb") as fh:
-            fh.write(payload)
-        os.replace(tmp, os.path.join(out_dir, name))
+    return [("episodes.npz", data),
+            ("manifest.json", (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())]
 
 
 def load(path: str) -> tuple[dict, dict]:

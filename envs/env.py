@@ -58,10 +58,13 @@ class EnvConfig:
       ray_chunk: candidates per scan step of the step's few visibility and placement rays
         (one per object slot, or one); None (default) tests a whole geom type in one
         broadcast instead of one sequential scan step (on a GPU, one kernel) per geom.
-      render_chunk: the frame's nearest-hit search: candidates per scan step (1, default),
-        or "pallas" for the Pallas kernel with tile culling (``envs.raycast_pallas``; the
-        fastest on an H100, in interpret mode and slow on a CPU), or "pallas-shade" for
-        search and shading in one kernel (``envs.render_pallas``); same frames either way.
+      render_kernel: the fast renderer's frame kernel (`observe.KERNELS`): "scan" (default,
+        a `lax.scan` over candidates), "pallas" (the nearest-hit search as one Pallas kernel
+        with tile culling, ``envs.raycast_pallas``; the fastest on an H100, in interpret mode
+        and slow on a CPU) or "pallas-shade" (search and shading in one Pallas kernel,
+        ``envs.render_pallas``); same frames from each.
+      render_chunk: candidates per scan step of the "scan" kernel's frame search (1,
+        default; None: a whole geom type at once); the Pallas kernels ignore it.
     """
 
     family: str = "roomr"
@@ -69,7 +72,18 @@ class EnvConfig:
     renderer: str = "fast"
     render_capacity: tuple[int, ...] | None = None
     ray_chunk: int | None = None
-    render_chunk: int | str | None = 1
+    render_kernel: str = "scan"
+    render_chunk: int | None = 1
+
+    def __post_init__(self):
+        if self.render_kernel not in observe.KERNELS:
+            raise ValueError(f"render_kernel must be one of {', '.join(observe.KERNELS)}, "
+                             f"got {self.render_kernel!r}.")
+        c = self.render_chunk
+        if c is not None and (isinstance(c, bool) or not isinstance(c, (int, np.integer))
+                              or c <= 0):
+            raise ValueError(f"render_chunk must be a positive integer or None (the kernel is "
+                             f"render_kernel), got {c!r}.")
 
 
 @struct.dataclass
@@ -171,7 +185,8 @@ def _observe(cfg: EnvConfig, state: State, success) -> tuple[Observation, SimFra
     else:
         xpos, xmat = kinematics(cfg, f, state.qpos)
         table = observe.room_table(cfg.family, f, cfg.render_capacity)
-        frame = observe.render(xpos, xmat, table, pose, cfg.camera, chunk=cfg.render_chunk)
+        frame = observe.render(xpos, xmat, table, pose, cfg.camera, kernel=cfg.render_kernel,
+                               chunk=cfg.render_chunk)
     obs = Observation(rgb=frame["rgb"], depth=frame["depth"], pose=pose,
                       action_success=jnp.asarray(success, bool), holding=state.held >= 0)
     return obs, SimFrame(geom_id=frame["geom_id"], geom_xpos=xpos, geom_xmat=xmat)

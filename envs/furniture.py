@@ -49,7 +49,7 @@ class Piece:
     colour: np.ndarray
 
 
-class _Frame:
+class WallFrame:
     """Local-to-world map for a piece against a wall at `origin` facing `normal`."""
 
     def __init__(self, origin, normal):

@@ -14,7 +14,8 @@ from envs import navigation as nav
 from envs import template as tp
 from envs.camera import CameraConfig
 from envs.raytests import SUPPORTED_TYPES
-from envs.render import GeomTable, geom_table_from_model, render
+from envs.render import KERNELS, GeomTable, geom_table_from_model, render  # noqa: F401
+# (KERNELS: re-exported, the values of envs.env.EnvConfig.render_kernel)
 
 RENDER_FIELDS = ("geom_size", "geom_rgba", "geom_texture")
 

@@ -13,11 +13,12 @@ a uniform branch per program, so a tile skips the geoms it cannot see. Conservat
 sphere that meets no ray of the tile cannot be hit by one, so the keys are the same.
 
 Status: checked against ``nearest`` in Pallas' interpret mode on the CPU (the tests). Used
-by ``render`` only when asked (``chunk="pallas"`` and the variants in ``SPECS``).
+by ``envs.render.render`` only when asked (``kernel="pallas"``, its tiling a ``TileSpec``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -30,11 +31,19 @@ from envs.raycast_core import NO_HIT, candidate_groups, key_mask, pack
 from envs.raytests import BOX, CAPSULE, HIT, PLANE, SPHERE
 
 PARAMS = 20  # o (3), A (3 x 3), s (3), visible (1), centre in camera frame (3), radius (1)
-# the ``chunk`` values that select this kernel: tile side (a power of two) and culling
-# (and "shade": the whole frame in one kernel, envs.render_pallas)
-SPECS = {"pallas": {"tile": 16, "cull": True}, "pallas-nocull": {"tile": 16, "cull": False},
-         "pallas-t8": {"tile": 8, "cull": True},
-         "pallas-shade": {"tile": 16, "cull": True, "shade": True}}
+
+
+@dataclasses.dataclass(frozen=True)
+class TileSpec:
+    """Static tiling of the Pallas frame kernels (this search and ``envs.render_pallas``).
+
+    Attributes:
+      tile: side of a program's square tile of pixels, a power of two.
+      cull: whether a tile tests only the candidates whose bounding sphere meets its cone.
+    """
+
+    tile: int = 16
+    cull: bool = True
 
 
 def bounding_radius(typ: int, s: jax.Array) -> jax.Array:

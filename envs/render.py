@@ -8,6 +8,12 @@ term + row term + focal term), so a geom-frame ray direction costs three multipl
 component and pixel. Shading is deferred: only the winning geom of each pixel is gathered.
 ``chunk`` (candidates per scan step) and the table's ``capacity`` are static.
 
+The frame's kernel (``kernel``, static, one of ``KERNELS``): "scan" (the default: the
+``lax.scan`` search above, shading in XLA), "pallas" (the search as one Pallas kernel,
+``envs.raycast_pallas``; shading in XLA) or "pallas-shade" (search and shading in one Pallas
+kernel, ``envs.render_pallas``); the Pallas kernels' tiling is a ``TileSpec`` (``tiles``),
+and they run in interpret mode off the GPU. Same frames from each (tests).
+
 Ray semantics follow MuJoCo's ``mj_ray`` (checked against the C function in the tests):
 - a ray starting inside a box, sphere or capsule hits its far side (the exit distance);
 - planes are one-sided: only rays coming from the +z side of the plane's frame hit, and a
@@ -20,7 +26,8 @@ Ray semantics follow MuJoCo's ``mj_ray`` (checked against the C function in the 
 
 Colour is ``rgba[:3] * texture * shading``: a procedural texture evaluated at the hit point
 in the geom's local frame (so the pattern moves with the object) and Lambert shading from a
-key and a fill directional light plus ambient (normals face the camera: two-sided).
+key and a fill directional light plus ambient (normals face the camera: two-sided); see
+``envs.shading``.
 """
 
 from __future__ import annotations
@@ -33,15 +40,20 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from envs import shading as S
 from envs.camera import CameraConfig, camera_basis
-from envs.raycast_core import nearest
+from envs.raycast_core import decode, nearest
+from envs.raycast_pallas import TileSpec, grid_keys
 from envs.raytests import BOX, CAPSULE, PLANE, SPHERE, SUPPORTED_TYPES  # noqa: F401 (re-exported)
+from envs.render_pallas import grid_render
 
-TEX_PLAIN, TEX_CHECKER, TEX_STRIPES = 0, 1, 2
-_L_KEY = np.array([0.25, 0.5, 0.83], np.float32) / np.linalg.norm([0.25, 0.5, 0.83])
-_L_FILL = np.array([-0.5, -0.3, 0.3], np.float32) / np.linalg.norm([-0.5, -0.3, 0.3])
-AMBIENT, KEY, FILL = 0.3, 0.6, 0.25
-BACKGROUND = (0.0, 0.0, 0.0)
+KERNELS = ("scan", "pallas", "pallas-shade")  # the frame's kernel (module docstring)
+
+
+def check_kernel(kernel) -> None:
+    """Raises ValueError unless `kernel` is one of ``KERNELS``."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}.")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,15 +161,21 @@ def raycast(geom_xpos, geom_xmat, table: GeomTable, origin, dirs, chunk=1):
                    chunk)
 
 
-def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
+def grid_cast(geom_xpos, geom_xmat, table, pose, cfg, kernel="scan", chunk=1,
+              tiles=TileSpec()):
     """``raycast`` over the camera's pixel grid, using that pixel rays are separable.
 
     The unnormalised ray of pixel (i, j) is ``x_j r + y_i u + f_px fwd``; in a geom frame
     each component is a per-column term plus a per-row term (one add per pixel).
 
+    Args:
+      kernel: static, one of ``KERNELS``: the search of "scan" (``chunk`` candidates per
+        scan step) or the Pallas search (``tiles``) of "pallas" and "pallas-shade".
+
     Returns:
       dist (H, W) along the unit rays (inf on a miss), geom_id (H, W), unit dirs (H, W, 3).
     """
+    check_kernel(kernel)
     h, w = cfg.height, cfg.width
     basis = camera_basis(pose)
     right, up, fwd = basis
@@ -166,15 +184,9 @@ def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
     fpx = jnp.float32(cfg.focal_px)
     dworld = tuple(xj * right[a] + yi * up[a] + fpx * fwd[a] for a in range(3))
     norm2 = xj * xj + yi * yi + fpx * fpx
-    if isinstance(chunk, str):  # experimental: one Pallas kernel (envs.raycast_pallas)
-        from envs.raycast_core import decode
-        from envs.raycast_pallas import SPECS, grid_keys
-
-        if chunk not in SPECS:
-            raise ValueError(f"chunk must be a positive integer, None or one of "
-                             f"{', '.join(SPECS)}, got {chunk!r}")
+    if kernel != "scan":  # experimental: one Pallas kernel (envs.raycast_pallas)
         key, ids, mask = grid_keys(geom_xpos, geom_xmat, table, pose[:3], basis, h, w,
-                                   cfg.focal_px, SPECS[chunk]["tile"], SPECS[chunk]["cull"])
+                                   cfg.focal_px, tiles.tile, tiles.cull)
         t, gid = decode(key, ids, mask)
     else:
         t, gid = nearest(geom_xpos, geom_xmat, table, pose[:3], basis, (xj, yi, fpx), norm2,
@@ -184,36 +196,8 @@ def _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk):
     return t * norm, gid, dirs
 
 
-def _surface(q, s, typ):
-    """Local outward normal (P,3) and in-face mask (P,3) of hit points q (P,3)."""
-    eye = jnp.eye(3, dtype=jnp.float32)
-    n_plane = jnp.broadcast_to(eye[2], q.shape)
-    n_sphere = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-    axis = q.at[:, 2].add(-jnp.clip(q[:, 2], -s[:, 1], s[:, 1]))
-    n_caps = axis / jnp.maximum(jnp.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
-    face = jnp.argmax(jnp.abs(q) / jnp.maximum(s, 1e-12), axis=-1)
-    n_box = eye[face] * jnp.where(jnp.take_along_axis(q, face[:, None], 1) < 0, -1.0, 1.0)
-    t = typ[:, None]
-    normal = jnp.where(
-        t == PLANE, n_plane, jnp.where(t == SPHERE, n_sphere, jnp.where(t == BOX, n_box, n_caps))
-    )
-    flat = (t == PLANE) | (t == BOX)  # flat faces: drop the normal axis from the pattern
-    in_face = jnp.where(flat, 1.0 - jnp.abs(jnp.where(t == PLANE, n_plane, n_box)), 1.0)
-    return normal, in_face
-
-
-def _texture(q, in_face, tex):
-    """Texture factor (P,) at local points q (P,3) for parameters tex (P,4)."""
-    kind, freq, contrast, phase = (tex[:, i] for i in range(4))
-    u = q * freq[:, None] + phase[:, None]
-    checker = jnp.mod(jnp.sum(jnp.floor(u) * in_face, -1), 2.0)
-    stripes = jnp.mod(jnp.floor(jnp.sum(q * in_face, -1) * freq + phase), 2.0)
-    kind = jnp.round(kind)
-    pattern = jnp.where(kind == TEX_CHECKER, checker, jnp.where(kind == TEX_STRIPES, stripes, 0))
-    return 1.0 - jnp.clip(contrast, 0.0, 1.0) * pattern
-
-
-def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chunk=1):
+def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, kernel="scan",
+           chunk=1, tiles=TileSpec()):
     """Renders one room.
 
     Args:
@@ -222,29 +206,25 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
       table: GeomTable of this room (no room axis).
       pose: (5,) camera pose ``(x, y, z, yaw, pitch)``.
       cfg: static camera configuration.
-      chunk: static candidates per scan step (None: a whole geom type at once), or a key of
-        ``envs.raycast_pallas.SPECS``: "pallas" etc., the Pallas search kernel, and
-        "pallas-shade", search and shading in one kernel (``envs.render_pallas``); interpret
-        mode off the GPU. On an H100 4 rendered fastest of 1 and 4, on the CPU 1
-        (``cavr bench render --chunks 1,4``).
+      kernel: static, one of ``KERNELS`` (module docstring): "scan" (default), "pallas" or
+        "pallas-shade".
+      chunk: static, the scan kernel's candidates per scan step (None: a whole geom type at
+        once; ignored by the Pallas kernels). On an H100 4 rendered fastest of 1 and 4, on
+        the CPU 1 (``cavr bench render --chunks 1,4``).
+      tiles: static ``TileSpec`` of the Pallas kernels (ignored by the scan kernel).
 
     Returns:
       dict with depth (H, W) float32 metres along the ray (``max_range`` on a miss),
       rgb (H, W, 3) uint8, geom_id (H, W) int32 (-1 on a miss) and normal (H, W, 3)
       float32 world normals facing the camera (zero on a miss).
     """
-    if isinstance(chunk, str):
-        from envs.raycast_pallas import SPECS
-
-        if SPECS.get(chunk, {}).get("shade"):  # the whole frame in one Pallas kernel
-            from envs.render_pallas import grid_render
-
-            return grid_render(geom_xpos, geom_xmat, table, pose, cfg, SPECS[chunk]["tile"],
-                               SPECS[chunk]["cull"])
+    check_kernel(kernel)
+    if kernel == "pallas-shade":  # the whole frame in one Pallas kernel
+        return grid_render(geom_xpos, geom_xmat, table, pose, cfg, tiles.tile, tiles.cull)
     h, w = cfg.height, cfg.width
     pose = jnp.asarray(pose, jnp.float32)
     origin = pose[:3]
-    t, gid, dirs = _grid_cast(geom_xpos, geom_xmat, table, pose, cfg, chunk)
+    t, gid, dirs = grid_cast(geom_xpos, geom_xmat, table, pose, cfg, kernel, chunk, tiles)
     t, gid, dirs = t.reshape(-1), gid.reshape(-1), dirs.reshape(-1, 3)
     hit = t <= cfg.max_range
     gid = jnp.where(hit, gid, -1)
@@ -256,17 +236,13 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
     point = origin + jnp.where(hit, t, 0.0)[:, None] * dirs
     q = jnp.einsum("pcl,pc->pl", rot, point - pos)
     size = table.size[g]
-    n_local, in_face = _surface(q, size, jnp.asarray(table.types)[g])
+    n_local, in_face = S.surface(q, size, jnp.asarray(table.types)[g])
     normal = jnp.einsum("pcl,pl->pc", rot, n_local)
-    normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
-    shade = (
-        AMBIENT
-        + KEY * jnp.maximum(normal @ jnp.asarray(_L_KEY), 0.0)
-        + FILL * jnp.maximum(normal @ jnp.asarray(_L_FILL), 0.0)
-    )
-    colour = table.rgba[g, :3] * (_texture(q, in_face, table.texture[g]) * shade)[:, None]
-    colour = jnp.where(hit[:, None], colour, jnp.asarray(BACKGROUND, jnp.float32))
-    rgb = jnp.round(jnp.clip(colour, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+    normal = S.face_camera(normal, dirs)
+    shade = S.lambert(normal)
+    colour = table.rgba[g, :3] * (S.texture(q, in_face, table.texture[g]) * shade)[:, None]
+    colour = jnp.where(hit[:, None], colour, jnp.asarray(S.BACKGROUND, jnp.float32))
+    rgb = S.to_rgb(colour)
     return {
         "depth": depth.reshape(h, w),
         "rgb": rgb.reshape(h, w, 3),
@@ -276,18 +252,18 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, chun
 
 
 def render_batch(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig,
-                 chunk=1):
+                 kernel="scan", chunk=1, tiles=TileSpec()):
     """Renders B rooms: ``vmap(render, in_axes=(0, 0, table_axes(table), 0, None))``.
 
     Args:
       geom_xpos: (B, G, 3); geom_xmat: (B, G, 3, 3) or (B, G, 9); pose: (B, 5).
       table: GeomTable whose leaves may or may not carry the room axis B.
-      cfg: static camera configuration; chunk: static, as in ``render``.
+      cfg: static camera configuration; kernel, chunk, tiles: static, as in ``render``.
 
     Returns:
       dict of ``render``'s outputs with a leading B axis.
     """
-    fn = functools.partial(render, chunk=chunk)
+    fn = functools.partial(render, kernel=kernel, chunk=chunk, tiles=tiles)
     return jax.vmap(fn, in_axes=(0, 0, table_axes(table), 0, None))(
         geom_xpos, geom_xmat, table, pose, cfg
     )

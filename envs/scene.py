@@ -110,7 +110,7 @@ def _place_furniture(rng, plan, cap):
                 wall_pt = start + along * t
                 kind = rng.choice(len(fu.WALL_PIECES), p=fu.WALL_PIECE_WEIGHTS
                                   / fu.WALL_PIECE_WEIGHTS.sum())
-                piece = fu.WALL_PIECES[kind](rng, fu._Frame(wall_pt, normal), room)
+                piece = fu.WALL_PIECES[kind](rng, fu.WallFrame(wall_pt, normal), room)
                 margin = 0.45
             if not _piece_fits(plan, room, piece, footprints, margin):
                 continue

@@ -7,8 +7,8 @@ import numpy as np
 from envs import template as tp
 
 
-def _summary(total_changes, moved_counts, open_deltas, disp, dz, twin, pickupables, energy,
-             area):
+def summary_of(total_changes, moved_counts, open_deltas, disp, dz, twin, pickupables, energy,
+              area):
     total_changes = np.asarray(total_changes)
     moved_counts = np.asarray(moved_counts)
     disp, dz = np.asarray(disp, float), np.asarray(dz, float)
@@ -56,5 +56,5 @@ def dataset_stats(arrays: dict, family: str) -> dict:
     ch = arrays["open_changed"].astype(bool)
     deltas = np.abs(os_ - og)[ch]
     total = moved.sum(1) + ch.sum(1)
-    return _summary(total, moved.sum(1), deltas, disp, dz, np.array(twin, bool),
+    return summary_of(total, moved.sum(1), deltas, disp, dz, np.array(twin, bool),
                     valid.sum(1), arrays["start_energy"], arrays["area"][s])

@@ -37,10 +37,10 @@ from envs import truth
 from envs.batching import per_room
 from envs.camera import CameraConfig, backproject
 from envs.objects import FAMILIES as SHAPE_FAMILIES
+from envs.observe import KERNELS as RENDER_KERNELS
 
 AGENTS = tuple(AGENT_REGISTRY)
 MAP_CELLS = {"roomr": 256, "mrmir": 512}  # 5 cm cells per side: 12.8 m and 25.6 m
-RENDER_KERNELS = {"scan": 1, "pallas": "pallas", "pallas-shade": "pallas-shade"}
 CATEGORY_RADIUS = 0.5  # an entity takes the label of the nearest object within this (metres)
 
 
@@ -65,7 +65,7 @@ class EpisodeConfig:
     render_kernel: str = "scan"  # frame search: scan, pallas, pallas-shade (RENDER_KERNELS)
 
     def __post_init__(self):
-        for name, value, allowed in (("agent", self.agent, AGENTS),
+        for name, value, allowed in (("agent", self.agent, tuple(AGENT_REGISTRY)),
                                      ("family", self.family, tuple(MAP_CELLS)),
                                      ("match_method", self.match_method, METHODS),
                                      ("render_kernel", self.render_kernel, RENDER_KERNELS)):
@@ -75,7 +75,7 @@ class EpisodeConfig:
     def env(self) -> E.EnvConfig:
         return E.EnvConfig(self.family, CameraConfig(resolution=self.resolution),
                            render_capacity=self.render_capacity,
-                           render_chunk=RENDER_KERNELS[self.render_kernel])
+                           render_kernel=self.render_kernel)
 
     def for_dataset(self, arrays: dict) -> EpisodeConfig:
         """This config with the renderer's per-type candidate counts of the dataset's rooms

@@ -16,6 +16,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from envs.env import Observation
+
 CAM_Z = 1.5
 RADIUS = 0.2
 STEP = 0.25
@@ -167,14 +169,9 @@ def reset(room: Room, pose, hw: int = 16) -> EnvState:
     return EnvState(pose, jnp.bool_(True), jnp.bool_(False), seen, depth, rgb)
 
 
-def obs(state: EnvState) -> dict:
-    return {
-        "rgb": state.rgb,
-        "depth": state.depth,
-        "pose": state.pose,
-        "action_success": state.success,
-        "holding": jnp.bool_(False),
-    }
+def obs(state: EnvState) -> Observation:
+    return Observation(rgb=state.rgb, depth=state.depth, pose=state.pose,
+                       action_success=state.success, holding=jnp.bool_(False))
 
 
 def collides(room: Room, xy):

@@ -56,25 +56,67 @@ def test_bench_episode_refuses_bad_device_counts(env4):
     assert r.returncode == 2 and "must be a multiple of the 4" in r.stderr
 
 
-def test_bench_compile_splits_the_compile_and_counts_equations(tmp_path, capsys):
-    from eval.bench import main as bench
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _own_file(name: str) -> str | None:
+    """The project's source file a record entry names, relative to the project (the record
+    names files under the project by relative or absolute paths); None for the equations of
+    JAX's transformations and of libraries."""
+    if name.startswith(("(", "library:")):
+        return None
+    if os.path.isabs(name):
+        if not name.startswith(ROOT + os.sep):
+            return None
+        name = os.path.relpath(name, ROOT)
+    return name.replace(os.sep, "/")
+
+
+def test_bench_compile_splits_the_compile_and_counts_equations(tmp_path, capsys, monkeypatch):
+    import collections
+
+    from eval.bench import compile as bench_compile
     from eval.cli.main import main
 
+    tables = []  # the full (file, function) -> equations table the record's top is cut from
+
+    def counting(closed_jaxpr):
+        tables.append(counted(closed_jaxpr))
+        return tables[-1]
+
+    counted = bench_compile.equations_by_function
+    monkeypatch.setattr(bench_compile, "equations_by_function", counting)
     out = tmp_path / "c.json"
-    assert bench.main(["compile", "--batch", "4", "--top", "5", *TINY_SETS,
-                       "--json", str(out)]) == 0
+    assert main(["bench", "compile", "--batch", "4", "--top", "5", *TINY_SETS,
+                 "--json", str(out)]) == 0
     rec = json.loads(out.read_text())
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == rec
     for k in ("trace_s", "lower_s", "compile_s"):
         assert rec[k] > 0
     assert abs(rec["total_s"] - rec["trace_s"] - rec["lower_s"] - rec["compile_s"]) < 1e-6
     assert rec["stablehlo_lines"] > 1000 and rec["jaxpr_equations"] > 1000
+    # the full table: every equation counted once, under a positive count
+    assert len(tables) == 1
+    table = tables[0]
+    total = rec["jaxpr_equations"]
+    assert sum(table.values()) == total and min(table.values()) > 0 and len(table) > 5
+    # the record's top: the table's five largest entries, largest first, shares of the total
     top = rec["top_functions"]
     assert len(top) == 5 and [t["equations"] for t in top] == sorted(
         (t["equations"] for t in top), reverse=True)
+    assert top[-1]["equations"] >= sorted(table.values(), reverse=True)[5]
+    for t in top:
+        assert table[(t["file"], t["function"])] == t["equations"]
+        assert t["share"] == pytest.approx(t["equations"] / total)
     assert sum(t["share"] for t in top) <= 1.0
-    # settling physics is one of the program's largest pieces
-    assert any(t["file"] == "envs/physics.py" for t in top)
+    # settling physics is in the program, and one of the largest of the project's own files
+    # (how many equations JAX's transformations make varies with its version)
+    per_file = collections.Counter()
+    for (f, _), n in table.items():
+        per_file[_own_file(f)] += n
+    assert per_file["envs/physics.py"] > 0
+    own = [f for f, _ in per_file.most_common() if f is not None]
+    assert "envs/physics.py" in own[:5], per_file.most_common(8)
     assert main(["bench", "compile", "--top", "0"]) == 2
-    assert capsys.readouterr().err.strip() == ("cavr bench: --batch and --top must be "
-                                               "positive, got 32 and 0.")
+    assert capsys.readouterr().err.strip() == ("cavr bench compile: --top must be a "
+                                               "positive integer, got 0.")

@@ -28,12 +28,16 @@ def test_import_boundaries(package):
 
 
 def test_agent_observation_has_no_ground_truth():
+    import dataclasses
+
     from envs import env as E
 
-    keys = {"rgb", "depth", "pose", "action_success", "holding", "_geom_id", "_geom_xpos",
-            "_geom_xmat"}
-    view = E.agent_view({k: None for k in keys})
-    assert set(view) == {"rgb", "depth", "pose", "action_success", "holding"}
+    fields = {f.name for f in dataclasses.fields(E.Observation)}
+    assert fields == {"rgb", "depth", "pose", "action_success", "holding"}
+    # the simulator's frame cache (hit geoms, geom poses) lives beside it in State, not in it
+    assert {f.name for f in dataclasses.fields(E.SimFrame)} == {"geom_id", "geom_xpos",
+                                                                 "geom_xmat"}
+    assert {"obs", "sim"} <= {f.name for f in dataclasses.fields(E.State)}
 
 
 def test_action_ids_agree():

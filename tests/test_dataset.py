@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from envs import dataset as ds
+from eval.jobs.datasets import write_dataset
 from envs.stats import dataset_stats
 from eval.jobs.roomr_reference import roomr_stats
 
@@ -22,7 +23,7 @@ def _cavr(*args, env=None):
 
 def test_write_load_round_trip_and_tamper_detection(tmp_path, roomr_small):
     arrays, manifest = roomr_small
-    ds.write(tmp_path / "d", arrays, manifest)
+    write_dataset(tmp_path / "d", arrays, manifest)
     a2, m2 = ds.load(str(tmp_path / "d"))
     assert m2["num_episodes"] == 100 and m2["generator_version"] == ds.GENERATOR_VERSION
     np.testing.assert_array_equal(a2["start_qpos"], arrays["start_qpos"])

@@ -21,7 +21,7 @@ CFG = E.EnvConfig(family="roomr", camera=CameraConfig(resolution=24))
 def fns():
     reset = jax.jit(functools.partial(E.reset, CFG))
     step = jax.jit(functools.partial(E.step, CFG))
-    observe = jax.jit(lambda s: s.replace(obs=E._observe(CFG, s, True)))
+    observe = jax.jit(lambda s: E.observed(CFG, s))
     return reset, step, observe
 
 
@@ -46,7 +46,7 @@ def _view_of(state, observe, target, slots_of_gid, want):
                 for p in (0, -1, -2):
                     s = observe(state.replace(xy=jnp.asarray(xy, jnp.float32), heading=jnp.int32(h),
                                               pitch=jnp.int32(p)))
-                    gid = np.asarray(s.obs["_geom_id"])
+                    gid = np.asarray(s.sim.geom_id)
                     if np.any(slots_of_gid[np.maximum(gid, 0)][gid >= 0] == want):
                         return s
     raise AssertionError("no view found")
@@ -56,12 +56,13 @@ def test_reset_two_phases_and_observation(roomr_small, fns):
     arrays, _ = roomr_small
     reset, _, _ = fns
     walk, unsh = E.two_phase(CFG, _task(arrays, 0))
-    np.testing.assert_array_equal(np.asarray(walk.obs["pose"]), np.asarray(unsh.obs["pose"]))
+    np.testing.assert_array_equal(np.asarray(walk.obs.pose), np.asarray(unsh.obs.pose))
     assert _energy(walk).sum() == 0 and _energy(unsh).sum() > 0
-    view = E.agent_view(walk.obs)
-    assert set(view) == {"rgb", "depth", "pose", "action_success", "holding"}
-    assert view["rgb"].dtype == jnp.uint8 and view["depth"].shape == (24, 24)
-    d = np.asarray(view["depth"])
+    view = walk.obs
+    assert isinstance(view, E.Observation) and isinstance(walk.sim, E.SimFrame)
+    assert view.rgb.dtype == jnp.uint8 and view.depth.shape == (24, 24)
+    assert walk.sim.geom_id.shape == (24, 24)
+    d = np.asarray(view.depth)
     assert np.all(np.isfinite(d)) and np.all(d > 0)
 
 
@@ -71,12 +72,12 @@ def test_navigation_and_bad_actions(roomr_small, fns):
     s = reset(_task(arrays, 2), E.UNSHUFFLE)
     z = jnp.zeros(3)
     s1 = step(s, A.ROTATE_LEFT, z)
-    assert int(s1.heading) == (int(s.heading) + 1) % 4 and bool(s1.obs["action_success"])
+    assert int(s1.heading) == (int(s.heading) + 1) % 4 and bool(s1.obs.action_success)
     # walk until a wall stops the agent: the failed move reports failure and does not move
     cur = s1
     for _ in range(60):
         nxt = step(cur, A.MOVE_AHEAD, z)
-        if not bool(nxt.obs["action_success"]):
+        if not bool(nxt.obs.action_success):
             np.testing.assert_array_equal(np.asarray(nxt.xy), np.asarray(cur.xy))
             break
         assert np.abs(np.linalg.norm(np.asarray(nxt.xy - cur.xy)) - 0.25) < 1e-5
@@ -84,16 +85,16 @@ def test_navigation_and_bad_actions(roomr_small, fns):
     else:
         raise AssertionError("never hit anything in 60 moves")
     up = step(step(s, A.LOOK_UP, z), A.LOOK_UP, z)  # +30 is the limit
-    assert int(up.pitch) == 1 and not bool(up.obs["action_success"])
+    assert int(up.pitch) == 1 and not bool(up.obs.action_success)
     for bad in (-1, 9, 1000):
         b = step(s, bad, z)
-        assert not bool(b.obs["action_success"])
+        assert not bool(b.obs.action_success)
         np.testing.assert_array_equal(np.asarray(b.qpos), np.asarray(s.qpos))
         assert int(b.heading) == int(s.heading)
     d = step(s, A.DONE, z)
     assert bool(d.done)
     after = step(d, A.ROTATE_LEFT, z)
-    assert int(after.heading) == int(d.heading) and not bool(after.obs["action_success"])
+    assert int(after.heading) == int(d.heading) and not bool(after.obs.action_success)
 
 
 def test_pickup_and_snap_drop_fix_a_moved_object(roomr_small, fns):
@@ -113,19 +114,19 @@ def test_pickup_and_snap_drop_fix_a_moved_object(roomr_small, fns):
     # walkthrough: interactions always fail
     w = _view_of(reset(_task(arrays, row), E.WALKTHROUGH), observe, np.asarray(goal[i]),
                  geom_obj, i)
-    assert not bool(step(w, A.PICKUP, goal[i]).obs["action_success"])
+    assert not bool(step(w, A.PICKUP, goal[i]).obs.action_success)
     v = _view_of(s, observe, np.asarray(now[i]), geom_obj, i)
     far = step(v, A.PICKUP, now[i] + jnp.array([0.0, 0.0, 3.0]))
-    assert not bool(far.obs["action_success"])  # the point is not near the object
+    assert not bool(far.obs.action_success)  # the point is not near the object
     p = step(v, A.PICKUP, now[i])
-    assert bool(p.obs["action_success"]) and bool(p.obs["holding"]) and int(p.held) == i
+    assert bool(p.obs.action_success) and bool(p.obs.holding) and int(p.held) == i
     # a navigation-only step (the walkthrough's and the retrace's) refuses the same pickup and
     # turns exactly as the full step does
     nav_step = jax.jit(functools.partial(E.step, CFG, interactions=False))
     with pytest.raises(ValueError, match="needs an observed state"):
         nav_step(v.replace(obs={}), A.ROTATE_LEFT, now[i])
     n = nav_step(v, A.PICKUP, now[i])
-    assert not bool(n.obs["action_success"]) and int(n.held) == -1
+    assert not bool(n.obs.action_success) and int(n.held) == -1
     np.testing.assert_array_equal(np.asarray(n.qpos), np.asarray(v.qpos))
     for a, b in zip(jax.tree.leaves(nav_step(v, A.ROTATE_LEFT, now[i])),
                     jax.tree.leaves(step(v, A.ROTATE_LEFT, now[i]))):
@@ -137,7 +138,7 @@ def test_pickup_and_snap_drop_fix_a_moved_object(roomr_small, fns):
     seen = _view_of(probe, observe, np.asarray(goal[i]), geom_obj, i)
     q = observe(p.replace(xy=seen.xy, heading=seen.heading, pitch=seen.pitch))
     dropped = step(q, A.DROP, goal[i])
-    assert bool(dropped.obs["action_success"]) and not bool(dropped.obs["holding"])
+    assert bool(dropped.obs.action_success) and not bool(dropped.obs.holding)
     e1 = _energy(dropped)
     assert e1[i] == 0.0
     assert np.all(e1[np.arange(len(e1)) != i] <= e0[np.arange(len(e0)) != i] + 1e-6)
@@ -150,7 +151,7 @@ def test_open_close_fixes_an_openness_change(roomr_small, fns):
     row = 1  # odd episode: one openness change
     k = int(np.flatnonzero(arrays["open_changed"][row])[0])
     s = reset(_task(arrays, row), E.UNSHUFFLE)
-    xpos, xmat = E._kinematics(CFG, s.task.fields, s.qpos)
+    xpos, xmat = E.kinematics(CFG, s.task.fields, s.qpos)
     g = int(lay.openable_geoms[k])
     geom_open = np.full(tp.template_model("roomr")[0].ngeom, -1)
     geom_open[lay.openable_geoms] = np.arange(lay.num_openables)
@@ -158,7 +159,7 @@ def test_open_close_fixes_an_openness_change(roomr_small, fns):
     e0 = _energy(s)
     assert e0[lay.cap.objects + k] == 1.0
     o = step(v, A.OPEN_CLOSE, xpos[g])
-    assert bool(o.obs["action_success"])
+    assert bool(o.obs.action_success)
     assert _energy(o)[lay.cap.objects + k] == 0.0
     back = step(observe(o), A.OPEN_CLOSE, xpos[g])  # toggles back to the shuffled openness
     assert _energy(back)[lay.cap.objects + k] == 1.0
@@ -175,8 +176,8 @@ def test_one_trace_for_a_batch(roomr_small):
     b = step(reset(t2, jnp.ones(2, jnp.int32)), jnp.array([A.ROTATE_LEFT, A.DONE]),
              jnp.zeros((2, 3)))
     assert step._cache_size() - before == 1
-    assert not bool(a.obs["action_success"][1]) and bool(b.done[1])
-    assert np.all(np.isfinite(np.asarray(b.obs["depth"])))
+    assert not bool(a.obs.action_success[1]) and bool(b.done[1])
+    assert np.all(np.isfinite(np.asarray(b.obs.depth)))
 
 
 def test_put_down_rests_on_the_surface_and_settles(roomr_small, fns):
@@ -198,7 +199,7 @@ def test_put_down_rests_on_the_surface_and_settles(roomr_small, fns):
     # put it back down where it was (no snap: far from the goal), on the same surface
     bottom = now[i] - jnp.array([0.0, 0.0, s.task.fields["obj_half"][i, 2]])
     d = step(p, A.DROP, bottom)
-    assert bool(d.obs["action_success"]) and bool(d.placed[i])
+    assert bool(d.obs.action_success) and bool(d.placed[i])
     after, _ = truth.object_poses(lay, d.qpos)
     np.testing.assert_allclose(np.asarray(after[i]), np.asarray(now[i]), atol=5e-3)
     settled = jax.jit(functools.partial(E.settle_state, CFG, steps=100))(d)
@@ -208,7 +209,7 @@ def test_put_down_rests_on_the_surface_and_settles(roomr_small, fns):
 
 
 def test_pallas_frame_search_gives_the_same_observations(roomr_small):
-    """EnvConfig.render_chunk='pallas' (the culled kernel; interpret mode here) observes what
+    """EnvConfig.render_kernel='pallas' (the culled kernel; interpret mode here) observes what
     the default scan observes, step for step."""
     import dataclasses
 
@@ -219,16 +220,18 @@ def test_pallas_frame_search_gives_the_same_observations(roomr_small):
     tasks = E.tasks_from_dataset(arrays, [1, 56])
     acts = [jnp.array([A.ROTATE_LEFT, A.MOVE_AHEAD]), jnp.array([A.LOOK_DOWN, A.ROTATE_RIGHT])]
     obs = []
-    for chunk in (1, "pallas"):
+    for kernel in ("scan", "pallas"):
         reset, step = E.batched(dataclasses.replace(CFG, render_capacity=cap,
-                                                    render_chunk=chunk))
+                                                    render_kernel=kernel))
         s = reset(tasks, jnp.ones(2, jnp.int32))
-        seen = [s.obs]
+        seen = [(s.obs, s.sim)]
         for a in acts:
             s = step(s, a, jnp.zeros((2, 3)))
-            seen.append(s.obs)
+            seen.append((s.obs, s.sim))
         obs.append(seen)
-    for scan, kernel in zip(*obs):
-        for key in ("rgb", "depth", "_geom_id", "pose"):
-            np.testing.assert_array_equal(np.asarray(kernel[key]), np.asarray(scan[key]))
-    assert len({np.asarray(o["_geom_id"]).tobytes() for o in obs[0]}) == 3  # the view changed
+    for (scan, scan_sim), (kernel, kernel_sim) in zip(*obs):
+        for key in ("rgb", "depth", "pose"):
+            np.testing.assert_array_equal(np.asarray(getattr(kernel, key)),
+                                          np.asarray(getattr(scan, key)))
+        np.testing.assert_array_equal(np.asarray(kernel_sim.geom_id), np.asarray(scan_sim.geom_id))
+    assert len({np.asarray(sim.geom_id).tobytes() for _, sim in obs[0]}) == 3  # the view changed

@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -31,6 +32,15 @@ def test_main_job_quick_default_solves_some_episodes(tmp_path):
     assert abs(metrics["unshuffle/success"]["mean"] - success.mean()) < 1e-9
     assert success.mean() > 0.2  # the CAVR agent fixes changes end to end
     assert json.loads((out / "config.json").read_text())["agent"] == "cavr"
+    # the same rows as the code before the agent moved into cavr_jax/agent.py (the file is
+    # that code's episodes.csv of this command; on this machine the two are byte for byte
+    # equal, the comparison allows for another CPU's last-bit rounding)
+    expected = _csv(os.path.join(os.path.dirname(__file__), "data",
+                                 "quick_default_episodes.csv"))
+    assert [list(r) for r in rows] == [list(r) for r in expected]  # the columns, in order
+    got = np.array([[float(v) for v in r.values()] for r in rows])
+    want = np.array([[float(v) for v in r.values()] for r in expected])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
 
 def test_resume_and_config_mismatch(tmp_path):
@@ -84,10 +94,17 @@ def test_compiled_programs_are_cached_on_disk(tmp_path, monkeypatch):
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(CAVR_CACHE=str(tmp_path / "cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     args = ("--agent", "null", "--episodes", "4", "--batch", "4")
-    assert _eval(*args, "--out", str(tmp_path / "a"), env=env).returncode == 0
+    first = _eval(*args, "--out", str(tmp_path / "a"), env=env)
+    assert first.returncode == 0, first.stderr
     entries = os.listdir(tmp_path / "cache" / "jax")
     assert entries  # the episode program (and smaller ones) were written
-    assert _eval(*args, "--out", str(tmp_path / "b"), env=env).returncode == 0
+    second = _eval(*args, "--out", str(tmp_path / "b"), env=env)
+    assert second.returncode == 0, second.stderr
+    # what the run is doing while the program compiles (or loads), on stderr
+    assert "eval null: compiling the episode program (" in first.stderr
+    assert re.search(r"eval null: compiled in \d+\.\d s", first.stderr), first.stderr
+    assert re.search(r"eval null: loaded from the compilation cache in \d+\.\d s",
+                     second.stderr), second.stderr
     assert (tmp_path / "a" / "episodes.csv").read_text() == (
         tmp_path / "b" / "episodes.csv").read_text()
     import jax
@@ -108,7 +125,8 @@ def test_compiled_programs_are_cached_on_disk(tmp_path, monkeypatch):
         jax.config.update("jax_compilation_cache_dir", before)
     # before JAX is imported, the cache is set through JAX's own variables and JAX stays
     # unimported (commands like --help and merge do not pay for it)
-    probe = ("import sys; from eval import cli; cli.enable_compile_cache(); "
+    probe = ("import sys; from eval.cli.main import enable_compile_cache; "
+             "enable_compile_cache(); "
              "assert 'jax' not in sys.modules; import jax; "
              "print(jax.config.jax_compilation_cache_dir)")
     r = subprocess.run([sys.executable, "-c", probe], check=False, capture_output=True, text=True,

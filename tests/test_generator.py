@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from envs import dataset as ds
+from eval.jobs.datasets import write_dataset
 from envs import mjx_model, objects, template
 from envs.fields import scene_fields
 from envs.quiet_mjx import mjx
@@ -55,8 +56,8 @@ def test_scenes_respect_capacity_and_ranges(family):
 def test_same_seed_same_bytes(tmp_path):
     a1, m1 = ds.generate("roomr", "val", episodes=3, seed=5, workers=1)
     a2, m2 = ds.generate("roomr", "val", episodes=3, seed=5, workers=1)
-    ds.write(tmp_path / "a", a1, m1)
-    ds.write(tmp_path / "b", a2, m2)
+    write_dataset(tmp_path / "a", a1, m1)
+    write_dataset(tmp_path / "b", a2, m2)
     for name in ("episodes.npz", "manifest.json"):
         h1 = hashlib.sha256((tmp_path / "a" / name).read_bytes()).hexdigest()
         h2 = hashlib.sha256((tmp_path / "b" / name).read_bytes()).hexdigest()

@@ -127,9 +127,12 @@ def scene():
 
 
 _raycast = jax.jit(raycast, static_argnames="chunk")
-_render = jax.jit(render, static_argnames="chunk")
+_render = jax.jit(render, static_argnames=("kernel", "chunk", "tiles"))
 SEARCHES = [1, None]  # one candidate per scan step (default), a whole type at once
-GRID_SEARCHES = SEARCHES + ["pallas"]  # and the experimental kernel (interpret mode here)
+# the frame's searches: the scan kernel's, and the experimental Pallas kernel (interpret mode
+# here)
+GRID_SEARCHES = [{"chunk": c} for c in SEARCHES] + [{"kernel": "pallas"}]
+GRID_IDS = ["scan-1", "scan-none", "pallas"]
 
 
 @pytest.mark.parametrize("chunk", SEARCHES)
@@ -198,8 +201,8 @@ def test_wall_depth_and_backprojection(scene):
 
 
 @pytest.mark.parametrize("qpos", QPOS, ids=["closed", "open"])
-@pytest.mark.parametrize("chunk", GRID_SEARCHES)
-def test_depth_matches_mj_ray(scene, qpos, chunk):
+@pytest.mark.parametrize("search", GRID_SEARCHES, ids=GRID_IDS)
+def test_depth_matches_mj_ray(scene, qpos, search):
     m_c, _, table, ref = scene
     d = _forward(m_c, qpos)
     dx = mjx.put_data(_MODEL, d)
@@ -210,7 +213,7 @@ def test_depth_matches_mj_ray(scene, qpos, chunk):
         off = ~_edges(ids_c)
         assert off.mean() > 0.6
         seen |= set(np.unique(ids_c).tolist())
-        fast = _render(d.geom_xpos, d.geom_xmat, table, jnp.asarray(pose), CFG, chunk=chunk)
+        fast = _render(d.geom_xpos, d.geom_xmat, table, jnp.asarray(pose), CFG, **search)
         slow = ref(dx, jnp.asarray(pose), jnp.asarray(ACTIVE))
         for out in (fast, slow):
             depth, ids = np.asarray(out["depth"]), np.asarray(out["geom_id"])
@@ -276,8 +279,8 @@ def test_geoms_with_materials():
                                [[0.1, 0.2, 0.3, 1.0], [0.5, 0.5, 0.5, 1.0]], atol=1e-7)
 
 
-@pytest.mark.parametrize("chunk", GRID_SEARCHES)
-def test_rays_from_inside_geoms(scene, chunk):
+@pytest.mark.parametrize("search", GRID_SEARCHES, ids=GRID_IDS)
+def test_rays_from_inside_geoms(scene, search):
     """mj_ray semantics: inside a box/sphere/capsule the far side is hit; planes one-sided."""
     m_c, _, table, _ = scene
     d = _forward(m_c, QPOS[0])
@@ -290,31 +293,85 @@ def test_rays_from_inside_geoms(scene, chunk):
         depth_c, ids_c = _mj_ray_image(m_c, d, pose, RES)
         assert (ids_c == GID[name]).all()
         out = _render(d.geom_xpos, d.geom_xmat, table, jnp.asarray(pose, jnp.float32), CFG,
-                      chunk=chunk)
+                      **search)
         np.testing.assert_array_equal(np.asarray(out["geom_id"]), ids_c)
         np.testing.assert_allclose(np.asarray(out["depth"]), depth_c, atol=1e-4)
     # Centre of sphere2 (radius 0.5): every ray exits at 0.5.
     out = _render(d.geom_xpos, d.geom_xmat, table, jnp.array([-1.5, 2.5, 1.0, 0.7, 0.1]), CFG,
-                  chunk=chunk)
+                  **search)
     np.testing.assert_allclose(np.asarray(out["depth"]), 0.5, atol=1e-5)
     # Below the floor looking up: the plane is one-sided, the ceiling-less room is a miss.
     below = jnp.array([-3.5, 3.5, -1.0, 0.0, math.pi / 2 - 0.3])
     depth_c, ids_c = _mj_ray_image(m_c, d, np.asarray(below), RES)
-    out = _render(d.geom_xpos, d.geom_xmat, table, below, CFG, chunk=chunk)
+    out = _render(d.geom_xpos, d.geom_xmat, table, below, CFG, **search)
     assert not (ids_c == GID["floor"]).any()
     np.testing.assert_array_equal(np.asarray(out["geom_id"]), ids_c)
 
 
-@pytest.mark.parametrize("chunk", [4, None, "pallas"])
-def test_chunked_broadcast_matches_scan(scene, chunk):
+@pytest.mark.parametrize("search", [{"chunk": 4}, {"chunk": None}, {"kernel": "pallas"}],
+                         ids=["scan-4", "scan-none", "pallas"])
+def test_chunked_broadcast_matches_scan(scene, search):
     m_c, _, table, _ = scene
     d = _forward(m_c, QPOS[1])
     pose = jnp.asarray(POSES[0])
-    fn = jax.jit(render, static_argnames="chunk")
-    a = fn(d.geom_xpos, d.geom_xmat, table, pose, CFG, chunk=chunk)
+    a = _render(d.geom_xpos, d.geom_xmat, table, pose, CFG, **search)
     b = _fast(d.geom_xpos, d.geom_xmat, table, pose, CFG)
     np.testing.assert_array_equal(a["geom_id"], b["geom_id"])
     np.testing.assert_allclose(a["depth"], b["depth"], rtol=2e-6)  # a few float32 ulps
+
+
+def test_kernel_settings_are_validated(scene):
+    """The frame's kernel is its own setting: a bad name is refused in one sentence, by the
+    env config and by the renderer; render_chunk is a chunk size only."""
+    from envs import env as E
+
+    with pytest.raises(ValueError) as e:
+        E.EnvConfig(render_kernel="bogus")
+    msg = str(e.value)
+    assert msg == "render_kernel must be one of scan, pallas, pallas-shade, got 'bogus'."
+    for chunk, got in (("pallas", "'pallas'"), (0, "0"), (True, "True")):  # not chunk sizes
+        with pytest.raises(ValueError) as e:
+            E.EnvConfig(render_chunk=chunk)
+        assert str(e.value) == ("render_chunk must be a positive integer or None (the kernel "
+                                f"is render_kernel), got {got}.")
+    assert E.EnvConfig(render_kernel="pallas-shade", render_chunk=None).render_chunk is None
+    m_c, _, table, _ = scene
+    d = _forward(m_c, QPOS[0])
+    with pytest.raises(ValueError, match="^kernel must be one of scan, pallas, pallas-shade, "
+                       "got 'pallas-t8'.$"):
+        render(d.geom_xpos, d.geom_xmat, table, jnp.asarray(POSES[0]), CFG, kernel="pallas-t8")
+
+
+def test_empty_room_is_the_same_from_every_kernel(scene):
+    """Nothing to hit (every geom parked): the Pallas kernels return the scan's frame."""
+    m_c, _, table, _ = scene
+    d = _forward(m_c, QPOS[0])
+    parked = table.__class__(table.geom_type, table.size, table.rgba, table.texture,
+                             jnp.zeros_like(table.active))
+    frames = [render(d.geom_xpos, d.geom_xmat, parked, jnp.asarray(POSES[0]), CFG, kernel=k)
+              for k in ("scan", "pallas", "pallas-shade")]
+    assert (np.asarray(frames[0]["geom_id"]) == -1).all()
+    for f in frames[1:]:
+        assert set(f) == set(frames[0])
+        for k, x in f.items():
+            assert x.dtype == frames[0][k].dtype, k
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(frames[0][k]))
+
+
+def test_bench_chunks_values_name_the_kernels():
+    """`cavr bench render --chunks` values: scan chunk sizes or a Pallas kernel and tiling."""
+    from envs.raycast_pallas import TileSpec
+    from eval.bench.render import FastVariant, parse_variant
+
+    assert parse_variant("1") == FastVariant("1", "scan", 1)
+    assert parse_variant(" None") == FastVariant("None", "scan", None)
+    assert parse_variant("pallas") == FastVariant("pallas", "pallas", 1, TileSpec(16, True))
+    assert parse_variant("pallas-nocull").tiles == TileSpec(16, False)
+    assert parse_variant("pallas-t8").tiles == TileSpec(8, True)
+    assert parse_variant("PALLAS-SHADE").kernel == "pallas-shade"
+    for bad in ("0", "-2", "x", "pallas-t4"):
+        with pytest.raises(ValueError):
+            parse_variant(bad)
 
 
 def test_shading_differs_between_faces(scene):

@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 
 from envs import dataset as ds
+from eval.jobs.datasets import write_dataset
 from envs import observe
 from envs import template as tp
 from envs.camera import CameraConfig
@@ -82,7 +83,7 @@ def test_fast_path_matches_mj_ray_on_generated_rooms(roomr_small):
 def test_render_command_writes_checkable_files(tmp_path, roomr_small):
     arrays, manifest = roomr_small
     data = tmp_path / "data"
-    ds.write(data, arrays, manifest)
+    write_dataset(data, arrays, manifest)
     out = tmp_path / "view"
     r = subprocess.run([sys.executable, "-m", "eval.cli.main", "render", "--data", str(data),
                         "--split", "val", "--episode", "3", "--stage", "unshuffle",
@@ -134,8 +135,8 @@ def test_reference_path_and_agent_geometry_on_a_generated_room(roomr_small):
     for name in ("fast", "ref"):
         cfg = E.EnvConfig("roomr", CameraConfig(resolution=RES), renderer=name)
         s = jax.jit(lambda t, c=cfg: E.reset(c, t, E.UNSHUFFLE))(task)
-        frames[name] = (np.asarray(s.obs["depth"]), np.asarray(s.obs["_geom_id"]))
-        pose = s.obs["pose"]
+        frames[name] = (np.asarray(s.obs.depth), np.asarray(s.sim.geom_id))
+        pose = s.obs.pose
     off = _off_edge(frames["ref"][1])
     np.testing.assert_allclose(frames["fast"][0][off], frames["ref"][0][off], atol=1e-4)
     depth, gid = frames["fast"]
@@ -159,10 +160,10 @@ def test_render_capacity_skips_parked_geoms_and_changes_nothing(roomr_small):
     mx = mjx_model.template("roomr")
     cfg = CameraConfig(resolution=RES)
 
-    def one(f, q, pose, capacity, chunk):
+    def one(f, q, pose, capacity, search):
         xpos, xmat, _ = mjx_model.kinematics(mx, f, q)
         return render(xpos, xmat, observe.room_table("roomr", f, capacity), pose, cfg,
-                      chunk=chunk)
+                      **search)
 
     eps = [0, 2, 55, 60]
     fs = [ds.episode_fields(arrays, e) for e in eps]
@@ -171,8 +172,8 @@ def test_render_capacity_skips_parked_geoms_and_changes_nothing(roomr_small):
     q = jnp.asarray(np.stack([f["start_qpos"] for f in fs]), jnp.float32)
     poses = np.stack([observe.agent_pose(f["agent_start"]) for f in fs])
     poses[:, 3] += np.arange(len(eps)) * np.pi / 2
-    for chunk in (1, None, "pallas"):
-        full, culled = (jax.jit(jax.vmap(functools.partial(one, capacity=c, chunk=chunk)))(
+    for search in ({"chunk": 1}, {"chunk": None}, {"kernel": "pallas"}):
+        full, culled = (jax.jit(jax.vmap(functools.partial(one, capacity=c, search=search)))(
             batch, q, jnp.asarray(poses)) for c in (None, cap))
         np.testing.assert_array_equal(np.asarray(culled["geom_id"]), np.asarray(full["geom_id"]))
         # depth: within the key's bin, 2^(b - 24) relative with b = 8 bits for 178 geoms
@@ -190,7 +191,7 @@ def test_tile_culling_keeps_every_winner(roomr_small):
     from envs import mjx_model
     from envs.camera import camera_basis
     from envs.raycast_core import candidate_groups
-    from envs.raycast_pallas import tile_visits
+    from envs.raycast_pallas import TileSpec, tile_visits
     from envs.render import render
 
     arrays, _ = roomr_small
@@ -207,8 +208,10 @@ def test_tile_culling_keeps_every_winner(roomr_small):
         pose = np.asarray(observe.agent_pose(f["agent_start"]), np.float32)
         pose[3] += turn
         pose = jnp.asarray(pose)
-        scan, kernel, whole = (jax.jit(render, static_argnames="chunk")(
-            xpos, xmat, table, pose, cfg, chunk=c) for c in (1, "pallas-t8", "pallas-shade"))
+        searches = ({}, {"kernel": "pallas", "tiles": TileSpec(tile=tile)},
+                    {"kernel": "pallas-shade"})
+        scan, kernel, whole = (jax.jit(render, static_argnames=("kernel", "tiles"))(
+            xpos, xmat, table, pose, cfg, **kw) for kw in searches)
         np.testing.assert_array_equal(np.asarray(kernel["geom_id"]), np.asarray(scan["geom_id"]))
         np.testing.assert_array_equal(np.asarray(kernel["depth"]), np.asarray(scan["depth"]))
         # the whole frame in one kernel (envs.render_pallas): the same frame, up to rounding

@@ -15,9 +15,11 @@ import textwrap
 
 import pytest
 from cli_helpers import TINY as TINY_STAGES
+from fake_programs import start_state_program
 
-from eval.scale import multihost
+from eval import results as R
 from eval.errors import UsageError
+from eval.scale import multihost
 
 TINY = ("--episodes", "4", "--batch", "4", *TINY_STAGES)
 
@@ -71,6 +73,7 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
     script = textwrap.dedent(f"""
         import json, numpy as np
         from eval import episode as EP
+        from eval import results as R
         from eval.jobs import evaluate as ev
         from eval.scale import sharding
         from eval.bench.episode import collectives
@@ -90,7 +93,7 @@ def test_sharded_eval_equals_single_device(tmp_path, env4):
             res[name] = {{"devices": len(sharding.mesh_devices(out)),
                          "shards": len(out["success"].addressable_shards),
                          "collectives": sum(collectives(compiled).values()),
-                         "rows": ev.episode_rows(arrays, [0, 1, 2, 3],
+                         "rows": R.episode_rows(arrays, [0, 1, 2, 3],
                                                  {{k: np.asarray(v) for k, v in out.items()}})}}
         res["inputs"] = len(inputs[1].start_qpos.sharding.device_set)
         # `cavr sweep` / `cavr ablate` on several devices: a packed sweep program (the
@@ -187,8 +190,8 @@ def _host_run(out, process_index, process_count, extra=()):
                                       "2", "--out", str(out), *extra])
     cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
     ids = multihost.host_batches(len(batches_of(n, args.batch)), process_index, process_count)
-    run_batches(ev.program_for("null", cfg), params, arrays, n, args.batch, args.seed, enc,
-                os.path.join(str(out), "partial"), functools.partial(ev.episode_rows, arrays),
+    run_batches(start_state_program(cfg), params, arrays, n, args.batch, args.seed, enc,
+                os.path.join(str(out), "partial"), functools.partial(R.episode_rows, arrays),
                 desc="host", batch_ids=ids)
     return ids
 
@@ -203,7 +206,8 @@ def test_merge_runs_equals_single_run(tmp_path, env4):
     r = _eval(env4, *single, "--out", str(tmp_path / "all"), "--devices", "1")  # assembles
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "all" / "metrics.json").read_text())["eval/compile_s"] == 0
-    r = _eval(env4, *single, "--out", str(tmp_path / "one"), "--devices", "2")
+    assert _host_run(tmp_path / "one", 0, 1) == [0, 1, 2, 3]  # one host runs every batch
+    r = _eval(env4, *single, "--out", str(tmp_path / "one"), "--devices", "1")  # assembles
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "all" / "episodes.csv").read_text() == \
         (tmp_path / "one" / "episodes.csv").read_text()
@@ -221,7 +225,7 @@ def test_merge_runs_equals_single_run(tmp_path, env4):
     part.write_text(json.dumps(rec))
     with pytest.raises(UsageError, match="different results"):
         multihost.merge_runs([tmp_path / "h1", tmp_path / "all"], str(tmp_path / "m3"))
-    r = subprocess.run([sys.executable, "-m", "eval.scale.multihost", "merge", "--out",
+    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "merge", "--out",
                         str(tmp_path / "m4"), str(tmp_path / "h0"), str(tmp_path / "other")],
                        capture_output=True, text=True, env=env4)
     assert r.returncode == 2 and "different configs" in r.stderr and "Traceback" not in r.stderr
@@ -235,15 +239,18 @@ HOST_SCRIPT = textwrap.dedent("""
     # hosts claim one folder at the same instant: stagger the claims.
     time.sleep(3 * pidx)
     from eval.jobs import evaluate as ev
+    from eval import results as R
     from eval.scale import sharding
     from eval.cli.main import build_parser
     from eval.jobs.runner import batches_of, run_batches
+    sys.path.insert(0, sys.argv[2])
+    from fake_programs import start_state_program
     args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8",
                                       "--batch", "2", "--out", sys.argv[1]])
     cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
     part, nb = os.path.join(args.out, "partial"), len(batches_of(n, args.batch))
-    run_batches(ev.program_for("null", cfg), params, arrays, n, args.batch, args.seed, enc,
-                part, functools.partial(ev.episode_rows, arrays), desc="host",
+    run_batches(start_state_program(cfg), params, arrays, n, args.batch, args.seed, enc,
+                part, functools.partial(R.episode_rows, arrays), desc="host",
                 place=sharding.placer(sharding.rooms_mesh(None)),
                 batch_ids=multihost.host_batches(nb, pidx, pcount))
     print("ASSEMBLE" if multihost.should_assemble(part, nb, pidx, pcount) else "SKIP", pidx)
@@ -260,7 +267,8 @@ def test_two_real_processes_share_a_folder(tmp_path, env4):
         port = s.getsockname()[1]
     env = dict(env4, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2")
-    procs = [subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(tmp_path / "run")],
+    procs = [subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(tmp_path / "run"),
+                               os.path.dirname(__file__)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               env=dict(env, JAX_PROCESS_ID=str(i))) for i in (0, 1)]
     outs = [p.communicate(timeout=300) for p in procs]

@@ -178,24 +178,46 @@ def test_resume_after_interruption_reproduces_the_run(trained, tmp_path):
 
 
 def test_cli_rejects_bad_values(tmp_path, capsys):
-    assert train_encoder.main(["--out", str(tmp_path / "r"), "--pairs", "5"]) == 2
+    from eval.cli.main import main
+
+    assert main(["train-encoder", "--out", str(tmp_path / "r"), "--pairs", "5"]) == 2
     err = capsys.readouterr().err
-    assert "--pairs must be at least 100, got 5." in err
+    assert "cavr train-encoder: --pairs must be at least 100, got 5." in err
     one_sentence(err)
     (tmp_path / "file").write_text("x")
-    assert train_encoder.main(["--out", str(tmp_path / "file")]) == 2
+    assert main(["train-encoder", "--out", str(tmp_path / "file")]) == 2
     one_sentence(capsys.readouterr().err)
-    assert train_encoder.main(["--out", str(tmp_path), "--epochs", "zero"]) == 2
+    assert main(["train-encoder", "--out", str(tmp_path), "--epochs", "zero"]) == 2
     one_sentence(capsys.readouterr().err)
-    assert bench_encoder.main(["--batch", "0"]) == 2
+    assert main(["bench", "encoder", "--batch", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("cavr bench encoder: --batch must be")
+    one_sentence(err)
+    assert main(["bench", "encoder", "--json", str(tmp_path)]) == 2  # a folder
     one_sentence(capsys.readouterr().err)
     assert not (tmp_path / "r").exists()
 
 
+def test_cli_defaults_are_the_training_defaults():
+    """The `cavr` parser (built without importing JAX) states the training defaults."""
+    from eval.cli.main import build_parser
+
+    parser = build_parser()
+    train = parser.parse_args(["train-encoder", "--out", "x"])
+    assert (train.epochs, train.batch_size) == (train_encoder.DEFAULT_EPOCHS,
+                                                train_encoder.DEFAULT_BATCH)
+    assert train.handler == "train.train_encoder:run"
+    bench = parser.parse_args(["bench", "encoder"])
+    assert bench.batch == train_encoder.DEFAULT_BATCH == bench_encoder.DEFAULT_BATCH
+    assert bench.handler == "train.bench_encoder:run"
+
+
 def test_bench_runs_at_tiny_size(tmp_path, capsys):
+    from eval.cli.main import main
+
     path = tmp_path / "bench.json"
     args = ["--tiny", "--batch", "2", "--embed-batch", "4", "--reps", "1", "--json", str(path)]
-    assert bench_encoder.main(args) == 0
+    assert main(["bench", "encoder", *args]) == 0
     record = json.loads(path.read_text())
     assert record["train_pairs_per_s"] > 0 and record["embed_clouds_per_s"] > 0
     assert record["batch"] == 2 and record["device"].startswith("cpu")

@@ -2,6 +2,8 @@
 
     cavr bench encoder [--json PATH] [--batch B] [--embed-batch E] [--reps R] [--tiny]
 
+(its arguments: ``eval.cli.bench_args``)
+
 Both figures time the jit-compiled program on synthetic clouds (the cost does not depend on
 the coordinates: FPS, ball query and the MLPs have fixed shapes): one compiling call, one
 warm-up call, then the median of ``reps`` timed calls, each ending in
@@ -14,7 +16,6 @@ from __future__ import annotations
 
 import resource
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -29,7 +30,7 @@ from cavr_jax.pointnet2 import (
     init_encoder,
     param_count,
 )
-from eval.cli.args import Parser, UsageError, int_at_least
+from eval.errors import UsageError
 from train.run_files import write_json
 from train.train_encoder import DEFAULT_BATCH, make_optimizer, make_train_step
 
@@ -72,8 +73,8 @@ def _peak_device_bytes() -> int | None:
     return None if not stats else stats.get("peak_bytes_in_use")
 
 
-def run(batch: int = DEFAULT_BATCH, embed_batch: int = 256, reps: int = 5,
-        config: EncoderConfig | None = None, seed: int = 0) -> dict:
+def measure(batch: int = DEFAULT_BATCH, embed_batch: int = 256, reps: int = 5,
+            config: EncoderConfig | None = None, seed: int = 0) -> dict:
     """Times one training step and one embedding batch; returns the result record.
 
     Args:
@@ -114,26 +115,12 @@ def run(batch: int = DEFAULT_BATCH, embed_batch: int = 256, reps: int = 5,
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``cavr bench encoder``: prints the figures, optionally writes JSON; 2 on a bad value."""
-    parser = Parser(prog="cavr bench encoder", description=__doc__.splitlines()[0])
-    parser.add_argument("--json", default=None, help="write the record to this path")
-    parser.add_argument("--batch", type=int_at_least("--batch", 1), default=DEFAULT_BATCH,
-                        help=f"pairs per training step (default {DEFAULT_BATCH})")
-    parser.add_argument("--embed-batch", type=int_at_least("--embed-batch", 1), default=256,
-                        help="clouds per embedding call (default 256)")
-    parser.add_argument("--reps", type=int_at_least("--reps", 1), default=5)
-    parser.add_argument("--tiny", action="store_true", help="a tiny network (smoke test)")
-    try:
-        args = parser.parse_args(argv)
-        if args.json is not None and Path(args.json).is_dir():
-            raise UsageError(f"--json {args.json} is a folder, not a file path.")
-    except UsageError as err:
-        print(f"cavr bench encoder: {err}", file=sys.stderr)
-        return 2
-    except SystemExit as done:  # --help
-        return int(done.code or 0)
-    record = run(args.batch, args.embed_batch, args.reps, TINY if args.tiny else None)
+def run(args) -> int:
+    """``cavr bench encoder`` from parsed arguments (``eval.cli.bench_args``): prints the
+    figures and, with ``--json``, writes the record."""
+    if args.json is not None and Path(args.json).is_dir():
+        raise UsageError(f"--json {args.json} is a folder, not a file path.")
+    record = measure(args.batch, args.embed_batch, args.reps, TINY if args.tiny else None)
     print(f"device {record['device']}, {record['params']} parameters, "
           f"{record['num_points']} points per cloud")
     print(f"training: {record['train_pairs_per_s']:.1f} pairs/s (batch {args.batch}, "
@@ -143,7 +130,3 @@ def main(argv: list[str] | None = None) -> int:
         write_json(Path(args.json), record)
         print(f"wrote {args.json}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

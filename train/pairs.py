@@ -32,13 +32,13 @@ import dataclasses
 import functools
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cavr_jax.atomic import write_atomic
 from cavr_jax.pointnet2 import resample_points
 from envs.objects import NUM_FAMILIES, quat_to_mat, sample_instance
 from envs.render import BOX, CAPSULE, SPHERE, GeomTable, raycast
@@ -279,14 +279,7 @@ def save_pairs(path: str | os.PathLike, splits: dict[str, PairSplit], meta: np.n
     for name, s in splits.items():
         arrays.update({f"{name}/{f}": getattr(s, f) for f in _PAIR_FIELDS})
         arrays.update({f"{name}/pool_{f}": getattr(s.pool, f) for f in _POOL_FIELDS})
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
 def _load(path: Path, meta: np.ndarray) -> dict[str, PairSplit] | None:

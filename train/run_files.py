@@ -8,14 +8,13 @@ then renamed, so a killed run resumes from the last complete epoch.
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
+
+from cavr_jax.atomic import write_atomic, write_json_atomic
 
 STATE_DIR = "state"
 STATE_FILE = "train_state.npz"
@@ -26,23 +25,10 @@ class RunError(ValueError):
     """A run folder cannot be used as asked; the message is one sentence."""
 
 
-def write_atomic(path: Path, write) -> None:
-    """Calls ``write(file)`` on a temporary file beside ``path``, then renames it to ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_json(path: Path, data: Any) -> None:
-    """Writes ``data`` as indented JSON, atomically."""
-    text = json.dumps(data, indent=2, sort_keys=True) + "\n"
-    write_atomic(path, lambda f: f.write(text.encode()))
+    """Writes ``data`` as indented JSON, atomically (``cavr_jax.atomic``)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, data)
 
 
 def save_state(run_dir: Path, params, opt_state, epoch: int, history: dict) -> None:
@@ -51,6 +37,7 @@ def save_state(run_dir: Path, params, opt_state, epoch: int, history: dict) -> N
     arrays.update({f"p/{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(params))})
     arrays.update({f"o/{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(opt_state))})
     arrays.update({f"h/{k}": np.asarray(history[k], np.float64) for k in HISTORY_KEYS})
+    (run_dir / STATE_DIR).mkdir(parents=True, exist_ok=True)
     write_atomic(run_dir / STATE_DIR / STATE_FILE, lambda f: np.savez(f, **arrays))
 
 
@@ -109,5 +96,6 @@ def plot_curves(path: Path, history: dict, title: str) -> None:
     ax_test.legend(loc="lower right")
     fig.suptitle(title)
     fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=100))
     plt.close(fig)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -37,7 +36,7 @@ import optax
 
 from cavr_jax.encoder_io import ENCODER_SUBDIR, save_encoder
 from cavr_jax.pointnet2 import EncoderConfig, PointNet2Encoder, encode_batch, init_encoder
-from eval.cli.args import Parser, UsageError, int_at_least
+from eval.errors import UsageError
 from train.metrics import accuracy_at, best_threshold, roc_auc
 from train.pairs import PairSplit, ViewConfig, load_or_make_pairs, split_sizes
 from train.run_files import (
@@ -310,42 +309,21 @@ def _final_metrics(params, config, train, test, history, last_eval, run_config,
     return metrics
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``cavr train-encoder``: returns 0 on success, 2 on a bad argument."""
-    parser = Parser(prog="cavr train-encoder",
-                    description="Train the PointNet++ geometric encoder on contrastive pairs.")
-    parser.add_argument("--out", required=True, help="run folder (resumes if it holds one)")
-    parser.add_argument("--pairs", type=int_at_least("--pairs", 100), default=77000)
-    parser.add_argument("--epochs", type=int_at_least("--epochs", 1), default=DEFAULT_EPOCHS)
-    parser.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
-    parser.add_argument("--batch-size", type=int_at_least("--batch-size", 1),
-                        default=DEFAULT_BATCH)
-    parser.add_argument("--encoder-config", default=None,
-                        help="JSON of an EncoderConfig (default: the default network)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    try:
-        args = parser.parse_args(argv)
-        out = Path(args.out)
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"--out {out} exists and is not a folder.")
-        config = EncoderConfig()
-        if args.encoder_config is not None:
-            try:
-                config = EncoderConfig.from_dict(json.loads(Path(args.encoder_config).read_text()))
-            except (OSError, ValueError, TypeError) as err:
-                raise UsageError(f"--encoder-config {args.encoder_config} is not a readable "
-                                 f"EncoderConfig JSON ({type(err).__name__}).") from None
-        metrics = train_and_evaluate(out, args.pairs, args.epochs, args.seed, args.batch_size,
-                                     config, progress=not args.quiet)
-    except (UsageError, RunError) as err:
-        print(f"cavr train-encoder: {err}", file=sys.stderr)
-        return 2
-    except SystemExit as done:  # --help
-        return int(done.code or 0)
+def run(args) -> int:
+    """``cavr train-encoder`` from parsed arguments (``eval.cli.main``): trains (or resumes)
+    the run and prints its test figures; UsageError / RunError for a bad value or folder."""
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} exists and is not a folder.")
+    config = EncoderConfig()
+    if args.encoder_config is not None:
+        try:
+            config = EncoderConfig.from_dict(json.loads(Path(args.encoder_config).read_text()))
+        except (OSError, ValueError, TypeError) as err:
+            raise UsageError(f"--encoder-config {args.encoder_config} is not a readable "
+                             f"EncoderConfig JSON ({type(err).__name__}).") from None
+    metrics = train_and_evaluate(out, args.pairs, args.epochs, args.seed, args.batch_size,
+                                 config, progress=not args.quiet)
     print(f"test pairs {metrics['test_pairs']}: accuracy {metrics.get('test_accuracy', 0):.4f}"
           f" (best threshold), ROC AUC {metrics.get('test_auc', 0):.4f}; wrote {out}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

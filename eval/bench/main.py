@@ -51,12 +51,12 @@ def run(a) -> int:
         rec = bench_step(a.batch, a.resolution, a.reps, a.skip_ref, a.parts)
     else:
         try:
-            chunks = tuple(bench_render._chunk(c.strip()) for c in a.chunks.split(","))
+            chunks = tuple(bench_render.parse_variant(c) for c in a.chunks.split(","))
         except ValueError:
             from eval.errors import UsageError
-            from envs.raycast_pallas import SPECS
 
-            raise UsageError(f"--chunks takes positive integers, none, {', '.join(SPECS)}; "
+            raise UsageError("--chunks takes positive integers, none, "
+                             f"{', '.join(bench_render.PALLAS_VARIANTS)}; "
                              f"got '{a.chunks}'.") from None
         if a.phases:
             rec = bench_render.phases(a.batch, a.resolution, chunks[0], a.reps,
@@ -95,10 +95,10 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool,
     rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
            "resolution": resolution, "reps": reps, "jax": jax.__version__,
            "render_capacity": list(cap)}
-    # ray_chunk, render_chunk: see EnvConfig
+    # ray_chunk, render_kernel: see EnvConfig
     variants = {"fast": {}, "fast_scan_rays": {"ray_chunk": 1},
-                "fast_pallas": {"render_chunk": "pallas"},
-                "fast_pallas_shade": {"render_chunk": "pallas-shade"}}
+                "fast_pallas": {"render_kernel": "pallas"},
+                "fast_pallas_shade": {"render_kernel": "pallas-shade"}}
     if not skip_ref:
         variants["ref"] = {}
     for name, extra in variants.items():
@@ -109,7 +109,7 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool,
         s = reset(tasks, jnp.ones(batch, jnp.int32))
         if name == "fast":
             default = cfg, s  # the default step, for --parts
-        first, med = bench_render._time(step, (s, acts, pts), reps)
+        first, med = bench_render.timed(step, (s, acts, pts), reps)
         rec[name] = {"room_steps_per_s": batch / med, "median_s": med, "first_s": first}
     if "ref" in rec:
         rec["ratio"] = rec["fast"]["room_steps_per_s"] / rec["ref"]["room_steps_per_s"]
@@ -133,8 +133,8 @@ def _step_parts(cfg, state, acts, pts, reps: int) -> dict:
     from envs import env as E
 
     render = jax.jit(jax.vmap(functools.partial(E.observed, cfg)))
-    out = {"render_s": bench_render._time(render, (state,), reps)[1]}
+    out = {"render_s": bench_render.timed(render, (state,), reps)[1]}
     for name, kw in (("no_render", {}), ("nav_no_render", {"interactions": False})):
         fn = jax.jit(jax.vmap(functools.partial(E.step, cfg, observe_now=False, **kw)))
-        out[f"{name}_s"] = bench_render._time(fn, (state, acts, pts), reps)[1]
+        out[f"{name}_s"] = bench_render.timed(fn, (state, acts, pts), reps)[1]
     return out

@@ -1,18 +1,18 @@
 """Benchmark: fast ray caster (``envs.render``) against vmapped ``mjx.ray`` (``envs.render_ref``).
 
-    python -m eval.bench.render --batch 64 --resolution 64 --json out.json
+    cavr bench render --batch 64 --resolution 64 --chunks 1,pallas --json out.json
 
 Both paths render the same batch of rooms in the same run (warm-up, then the median of
-several timed repetitions with ``block_until_ready``). The scene comes from a builder
-function ``scene_fn(batch, seed) -> BenchScene``; ``default_scene`` is a test-like room of
-about 100 geoms until the procedural room template exists (``run(scene_fn=...)``).
+several timed repetitions with ``block_until_ready``). The fast path is timed in each
+variant a ``--chunks`` value names (``parse_variant``): a scan chunk size or a Pallas
+kernel with its tiling. The scene comes from a builder function ``scene_fn(batch, seed) ->
+BenchScene``; ``default_scene`` is a test-like room of about 100 geoms until the procedural
+room template exists (``run(scene_fn=...)``).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import statistics
 import time
 
@@ -23,10 +23,48 @@ import numpy as np
 from envs.quiet_mjx import mjx
 
 from envs.camera import CameraConfig
-from envs.raycast_pallas import SPECS, tile_visits
-from envs.render import geom_table_from_model, render_batch, table_axes
+from envs.raycast_pallas import TileSpec, tile_visits
+from envs.render import geom_table_from_model, grid_cast, render, render_batch, table_axes
 from envs.render_ref import render_ref_batch
-from eval.jobs.files import write_bytes_atomic
+
+
+@dataclasses.dataclass(frozen=True)
+class FastVariant:
+    """One setting of the fast path: ``render(..., kernel=kernel, chunk=chunk, tiles=tiles)``.
+
+    Attributes:
+      name: the ``--chunks`` value it comes from, as the record's keys spell it ("1", "None",
+        "pallas", ...).
+      kernel: ``envs.render.KERNELS`` entry; chunk: the scan kernel's candidates per scan
+        step; tiles: the Pallas kernels' ``TileSpec``.
+    """
+
+    name: str
+    kernel: str = "scan"
+    chunk: int | None = 1
+    tiles: TileSpec = TileSpec()
+
+
+# the Pallas ``--chunks`` values: the kernel and its tiling
+PALLAS_VARIANTS = {
+    "pallas": FastVariant("pallas", "pallas"),
+    "pallas-nocull": FastVariant("pallas-nocull", "pallas", tiles=TileSpec(cull=False)),
+    "pallas-t8": FastVariant("pallas-t8", "pallas", tiles=TileSpec(tile=8)),
+    "pallas-shade": FastVariant("pallas-shade", "pallas-shade"),
+}
+
+
+def parse_variant(s: str) -> FastVariant:
+    """The fast-path variant a ``--chunks`` value names: a positive integer or "none" (the
+    scan kernel with that chunk; none: a whole geom type at once) or a key of
+    ``PALLAS_VARIANTS``; ValueError otherwise."""
+    s = s.strip().lower()
+    if s in PALLAS_VARIANTS:
+        return PALLAS_VARIANTS[s]
+    chunk = None if s == "none" else int(s)
+    if chunk is not None and chunk <= 0:
+        raise ValueError(f"a chunk must be positive, got {s}")
+    return FastVariant(str(chunk), "scan", chunk)
 
 
 @dataclasses.dataclass
@@ -119,7 +157,7 @@ def default_scene(batch: int, seed: int = 0, n_objects: int = 84) -> BenchScene:
                       texture=texture)
 
 
-def _time(fn, args, reps: int) -> tuple[float, float]:
+def timed(fn, args, reps: int) -> tuple[float, float]:
     """(compile + first run seconds, median seconds of ``reps`` timed runs)."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
@@ -131,6 +169,8 @@ def _time(fn, args, reps: int) -> tuple[float, float]:
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
     return first, statistics.median(times)
+
+
 
 
 def _prepared(scene: BenchScene):
@@ -145,9 +185,11 @@ def _prepared(scene: BenchScene):
     return mx, data, table, size, jnp.asarray(scene.poses, jnp.float32)
 
 
-def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=default_scene,
+def run(batch: int, resolution: int, reps: int = 5,
+        variants=(FastVariant("1"), FastVariant("8", chunk=8)), scene_fn=default_scene,
         seed: int = 0, skip_ref: bool = False) -> dict:
-    """Times both paths on one batch; returns the result record."""
+    """Times both paths on one batch, the fast one in each of `variants` (``FastVariant``s,
+    e.g. from ``parse_variant``); returns the result record."""
     scene = scene_fn(batch, seed)
     cfg = CameraConfig(resolution=resolution)
     mx, data, table, size, poses = _prepared(scene)
@@ -156,23 +198,25 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
            "resolution": resolution, "ngeom": int(scene.model.ngeom), "reps": reps,
            "jax": jax.__version__, "fast": {}}
     rec["capacity"] = None if scene.capacity is None else list(scene.capacity)
-    for chunk in chunks:
+    for v in variants:
+        pallas = v.kernel != "scan"
         caps = (None,) + (() if scene.capacity is None else (scene.capacity,))
-        for cap in caps[-1:] if isinstance(chunk, str) else caps:  # Pallas: capacity only
+        for cap in caps[-1:] if pallas else caps:  # Pallas: capacity only
             tb = dataclasses.replace(table, capacity=cap)
-            fast = jax.jit(lambda xp, xm, t, p, c=chunk: render_batch(xp, xm, t, p, cfg, chunk=c))
-            name = str(chunk) + ("+cap" if cap else "")
+            fast = jax.jit(lambda xp, xm, t, p, v=v: render_batch(
+                xp, xm, t, p, cfg, kernel=v.kernel, chunk=v.chunk, tiles=v.tiles))
+            name = v.name + ("+cap" if cap else "")
             try:
-                first, med = _time(fast, (data.geom_xpos, data.geom_xmat, tb, poses), reps)
+                first, med = timed(fast, (data.geom_xpos, data.geom_xmat, tb, poses), reps)
             except Exception as e:  # the experimental kernel may not lower on a backend
-                if not isinstance(chunk, str):
+                if not pallas:
                     raise
                 rec["fast"][name] = {"error": f"{type(e).__name__}: {str(e)[:2000]}"}
                 continue
             rec["fast"][name] = {"fps": batch / med, "median_s": med, "first_s": first}
-        if isinstance(chunk, str) and SPECS[chunk]["cull"]:
-            rec.setdefault("tile_tests_fraction", {})[chunk] = tile_tests_fraction(
-                data, table, poses, cfg, SPECS[chunk]["tile"], scene.capacity)
+        if pallas and v.tiles.cull:
+            rec.setdefault("tile_tests_fraction", {})[v.name] = tile_tests_fraction(
+                data, table, poses, cfg, v.tiles.tile, scene.capacity)
     best = max((k for k in rec["fast"] if "fps" in rec["fast"][k]),
                key=lambda k: rec["fast"][k]["fps"])
     rec["fast_best_chunk"], rec["fast_fps"] = best, rec["fast"][best]["fps"]
@@ -180,7 +224,7 @@ def run(batch: int, resolution: int, reps: int = 5, chunks=(1, 8), scene_fn=defa
         active = None if scene.active is None else jnp.broadcast_to(
             jnp.asarray(scene.active), (batch, scene.model.ngeom))
         ref = jax.jit(lambda d, p, s, a: render_ref_batch(mx, d, p, cfg, geom_size=s, active=a))
-        first, med = _time(ref, (data, poses, size, active), reps)
+        first, med = timed(ref, (data, poses, size, active), reps)
         rec["ref"] = {"fps": batch / med, "median_s": med, "first_s": first}
         rec["ref_fps"] = batch / med
         rec["ratio"] = rec["fast_fps"] / rec["ref_fps"]
@@ -206,32 +250,34 @@ def tile_tests_fraction(data, table, poses, cfg, tile, capacity, rooms: int = 8)
     return float(np.mean(fractions))
 
 
-def phases(batch: int, resolution: int, chunk, reps: int = 5, scene_fn=default_scene,
-           seed: int = 0) -> dict:
-    """Where a frame's time goes: the nearest-hit search alone and the whole render (shading
-    and outputs = render - search), each jitted and timed on its own, plus XLA's cost
-    analysis (flops, bytes accessed) of each program. Uses the scene's render capacity when
-    it has one."""
-    from envs.render import _grid_cast, render, table_axes
-
+def phases(batch: int, resolution: int, variant: FastVariant, reps: int = 5,
+           scene_fn=default_scene, seed: int = 0) -> dict:
+    """Where a frame's time goes in `variant`: the nearest-hit search alone (for
+    "pallas-shade", the Pallas search) and the whole render (shading and outputs = render -
+    search), each jitted and timed on its own, plus XLA's cost analysis (flops, bytes
+    accessed) of each program. Uses the scene's render capacity when it has one."""
+    v = variant
     scene = scene_fn(batch, seed)
     cfg = CameraConfig(resolution=resolution)
     _, data, table, _, poses = _prepared(scene)
     table = dataclasses.replace(table, capacity=scene.capacity)
     axes = (0, 0, table_axes(table), 0)
 
+    kw = {"kernel": v.kernel, "chunk": v.chunk, "tiles": v.tiles}
     programs = {
-        "search": lambda xp, xm, tb, p: _grid_cast(xp, xm, tb, p, cfg, chunk)[:2],
-        "render": lambda xp, xm, tb, p: render(xp, xm, tb, p, cfg, chunk=chunk),
+        "search": lambda xp, xm, tb, p: grid_cast(xp, xm, tb, p, cfg, **kw)[:2],
+        "render": lambda xp, xm, tb, p: render(xp, xm, tb, p, cfg, **kw),
     }
     dev = jax.devices()[0]
     rec = {"device": f"{dev.platform}:{dev.device_kind}", "batch": batch,
-           "resolution": resolution, "chunk": chunk, "reps": reps, "jax": jax.__version__,
+           "resolution": resolution, "variant": v.name, "kernel": v.kernel,
+           "chunk": v.chunk if v.kernel == "scan" else v.name, "reps": reps,
+           "jax": jax.__version__,
            "capacity": None if scene.capacity is None else list(scene.capacity), "phases": {}}
     args = (data.geom_xpos, data.geom_xmat, table, poses)
     for name, fn in programs.items():
         prog = jax.jit(jax.vmap(fn, in_axes=axes))
-        first, med = _time(prog, args, reps)
+        first, med = timed(prog, args, reps)
         cost = prog.lower(*args).compile().cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         rec["phases"][name] = {
@@ -246,37 +292,3 @@ def phases(batch: int, resolution: int, chunk, reps: int = 5, scene_fn=default_s
             p["achieved_tflops"] = p["flops"] / p["median_s"] / 1e12
             p["achieved_tb_per_s"] = (p["bytes_accessed"] or 0) / p["median_s"] / 1e12
     return rec
-
-
-def _chunk(s: str):
-    from envs.raycast_pallas import SPECS
-
-    if s.lower() in SPECS:
-        return s.lower()
-    v = None if s.lower() == "none" else int(s)
-    if v is not None and v <= 0:
-        raise ValueError(s)
-    return v
-
-
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--batch", type=int, default=16)
-    p.add_argument("--resolution", type=int, default=64)
-    p.add_argument("--reps", type=int, default=5)
-    p.add_argument("--chunks", type=lambda s: [_chunk(x) for x in s.split(",")], default=[1, 8],
-                   help="comma list of fast-path chunk sizes ('none' = whole type at once)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--skip-ref", action="store_true")
-    p.add_argument("--json", type=str, default=None)
-    a = p.parse_args(argv)
-    rec = run(a.batch, a.resolution, a.reps, tuple(a.chunks), seed=a.seed, skip_ref=a.skip_ref)
-    text = json.dumps(rec, indent=2)
-    print(text)
-    if a.json:
-        write_bytes_atomic(a.json, (text + "\n").encode())
-    return rec
-
-
-if __name__ == "__main__":
-    main()

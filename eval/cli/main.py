@@ -179,7 +179,8 @@ def enable_compile_cache() -> None:
 
 # Errors a command reports in one sentence (exit code 2), by module and class name: a module
 # not imported yet cannot have raised its error, so none is imported here just to check.
-_USER_ERRORS = (("envs.dataset", "DatasetError"), ("cavr_jax.encoder_io", "EncoderCheckpointError"),
+_USER_ERRORS = (("envs.dataset", "DatasetError"),
+                ("cavr_jax.encoder_io", "EncoderCheckpointError"),
                 ("train.run_files", "RunError"))
 
 
@@ -188,6 +189,8 @@ def _user_message(err: BaseException) -> str | None:
     if isinstance(err, UsageError):
         return str(err)
     if isinstance(err, OSError):
+        if err.filename is None:
+            return f"{str(err.strerror or err).rstrip('.')}."
         return f"{err.strerror}: '{err.filename}'."
     for module, name in _USER_ERRORS:
         cls = getattr(sys.modules.get(module), name, None)

@@ -7,7 +7,8 @@ import time
 
 from envs import dataset as ds
 from envs.stats import dataset_stats as compute_stats
-from eval.jobs.datasets import check_writable, generate_with_progress, get_dataset
+from eval.jobs.datasets import check_writable, generate_with_progress, get_dataset, \
+    write_dataset
 
 
 def generate(args) -> int:
@@ -19,7 +20,7 @@ def generate(args) -> int:
                               f"{', '.join(ds.PHYSICS)}.")
     arrays, manifest = generate_with_progress(args.dataset, args.split, args.episodes, args.seed,
                                               workers=args.workers, physics=args.physics)
-    ds.write(args.out, arrays, manifest)
+    write_dataset(args.out, arrays, manifest)
     print(f"wrote {manifest['num_episodes']} {args.dataset}/{args.split} episodes to {args.out} "
           f"in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -7,14 +7,19 @@ import os
 from tqdm import tqdm
 
 from envs import dataset as ds
-from eval.jobs.files import cache_dir
+from eval.jobs.files import cache_dir, temp_name, write_bytes_atomic
+
+
+def write_dataset(out_dir: str, arrays: dict, manifest: dict) -> None:
+    """Writes a dataset folder (`envs.dataset.dataset_files`), each file atomically."""
+    os.makedirs(out_dir, exist_ok=True)
+    for name, payload in ds.dataset_files(arrays, manifest):
+        write_bytes_atomic(os.path.join(out_dir, name), payload)
 
 
 def check_writable(folder: str) -> None:
     """Fails early (OSError) when `folder` cannot be created or written."""
     os.makedirs(folder, exist_ok=True)
-    from eval.jobs.files import temp_name
-
     probe = temp_name(os.path.join(folder, ".cavr-write-probe"))
     with open(probe, "w") as fh:
         fh.write("")
@@ -45,7 +50,7 @@ def get_dataset(family, split, episodes, seed, data=None):
             pass  # stale or damaged cache entry: regenerate it
     arrays, manifest = generate_with_progress(family, split, n, seed)
     try:
-        ds.write(folder, arrays, manifest)
+        write_dataset(folder, arrays, manifest)
     except OSError:
         pass  # a read-only cache is not an error
     return arrays, manifest

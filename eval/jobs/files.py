@@ -1,23 +1,23 @@
-"""Atomic result files: write to a temporary name, then rename."""
+"""Run files: the cache folder, and the clean-up of temporary files a killed run left.
+
+The atomic write itself is `cavr_jax.atomic` (the one for the whole project)."""
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import socket
+
+from cavr_jax.atomic import temp_name, write_atomic, write_bytes_atomic, write_json_atomic
+
+__all__ = ["cache_dir", "remove_stale_temps", "temp_name", "write_atomic", "write_bytes_atomic",
+           "write_json_atomic"]
 
 
 def cache_dir() -> str:
     """Where generated datasets and compiled programs are kept: ``$CAVR_CACHE``, default
     ``~/.cache/cavr``."""
     return os.environ.get("CAVR_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "cavr"))
-
-
-def temp_name(path: str) -> str:
-    """A temporary name next to `path`, unique per host and process (hosts may share a run
-    folder)."""
-    return f"{path}.{socket.gethostname()}-{os.getpid()}.tmp"
 
 
 def remove_stale_temps(folder: str) -> list[str]:
@@ -51,14 +51,3 @@ def _alive(pid: int) -> bool:
     except PermissionError:  # someone else's live process
         return True
     return True
-
-
-def write_bytes_atomic(path: str, payload: bytes) -> None:
-    tmp = temp_name(path)
-    with open(tmp, "wb") as fh:
-        fh.write(payload)
-    os.replace(tmp, path)
-
-
-def write_json_atomic(path: str, obj, indent: int = 2) -> None:
-    write_bytes_atomic(path, (json.dumps(obj, indent=indent, sort_keys=True) + "\n").encode())

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 
-from envs.stats import _summary
+from envs.stats import summary_of
 
 # Known defect of the 2023 train file: goal poses hundreds of metres below the floor.
 SKIP = {("FloorPlan205", 12), ("FloorPlan205", 23), ("FloorPlan205", 32), ("FloorPlan205", 33),
@@ -48,4 +48,4 @@ def roomr_stats(path: str, max_episodes: int | None = None) -> dict:
                 break
         if max_episodes and count >= max_episodes:
             break
-    return _summary(total, moved_n, deltas, disp, dz, np.array(twin), picks, energy, None)
+    return summary_of(total, moved_n, deltas, disp, dz, np.array(twin), picks, energy, None)

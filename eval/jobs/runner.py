@@ -140,17 +140,3 @@ def write_csv_atomic(path: str, rows: list[dict], columns) -> None:
     w.writeheader()
     w.writerows(rows)
     write_bytes_atomic(path, buf.getvalue().encode())
-
-
-def mean_ci(x, lo=0.0, hi=None, z: float = 1.96, key: str = "ci95") -> dict:
-    """Mean and a normal-approximation interval (95% at z = 1.96) under `key`, clipped to
-    [lo, hi]."""
-    x = np.asarray(x, float)
-    x = x[np.isfinite(x)]
-    if len(x) == 0:
-        return {"mean": None, key: None, "n": 0}
-    half = z * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else 0.0
-    a, b = x.mean() - half, x.mean() + half
-    a = a if lo is None else max(a, lo)
-    b = b if hi is None else min(b, hi)
-    return {"mean": float(x.mean()), key: [float(a), float(b)], "n": int(len(x))}

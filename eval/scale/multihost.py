@@ -8,7 +8,7 @@ hosts during the run, so no cross-host collectives are needed. The hosts either 
 shared run folder (their partial files never collide) or into one folder each, merged
 afterwards with
 
-    python -m eval.scale.multihost merge --out runs/all runs/host0 runs/host1
+    cavr merge --out runs/all runs/host0 runs/host1
 
 after which `cavr eval` with the same arguments and `--out runs/all` only assembles the results.
 `docs/SCALING.md` has a worked example.
@@ -128,8 +128,8 @@ def should_assemble(part_dir: str, num_batches: int, process_index: int,
     missing = missing_batches(part_dir, num_batches, name)
     if missing:
         print(f"{len(missing)} of {num_batches} batches are not in '{part_dir}' (other hosts' "
-              "folders); merge them with `python -m eval.scale.multihost merge`, then rerun with the "
-              "same arguments.", file=sys.stderr)
+              "folders); merge them with `cavr merge`, then rerun with the same arguments.",
+              file=sys.stderr)
         return False
     return True
 
