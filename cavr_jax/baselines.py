@@ -46,9 +46,12 @@ class NullState(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class NullAgent:
-    """RoomR's do-nothing baseline: the room ends as shuffled."""
+    """RoomR's do-nothing baseline: the room ends as shuffled. `DONE` at every step; it
+    declares itself `passive`, so the episode program scores the shuffled room without
+    running its stages."""
 
     cfg: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+    passive = True  # a class attribute, not a field: it never acts
 
     def init(self, key: Array) -> NullState:
         del key

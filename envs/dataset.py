@@ -234,6 +234,15 @@ def map_cpu_workers(fn, items, workers: int):
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _cpu_device(on: bool):
+    """A context in which JAX places new arrays and computations on the CPU (when `on`)."""
+    if not on:
+        return contextlib.nullcontext()
+    import jax
+
+    return jax.default_device(jax.devices("cpu")[0])
+
+
 def generate(family: str, split: str, episodes: int | None = None, seed: int = 0,
              workers: int | None = None, progress=None, physics: str = "c"
              ) -> tuple[dict, dict]:
@@ -256,10 +265,14 @@ def generate(family: str, split: str, episodes: int | None = None, seed: int = 0
                 progress(len(r[1]))
     else:
         results = []
-        for j in jobs:
-            results.append(_work(j))
-            if progress:
-                progress(len(results[-1][1]))
+        # the C-physics path's few JAX computations (energies) run on the CPU here too, as in
+        # the worker processes: a split is the same, array for array, on any machine and for
+        # any worker count (`physics="mjx"` is meant for the accelerator)
+        with _cpu_device(physics == "c"):
+            for j in jobs:
+                results.append(_work(j))
+                if progress:
+                    progress(len(results[-1][1]))
     arrays = {k: np.stack([np.asarray(r[0][k]) for r in results]) for k in SCENE_KEYS}
     eps = [(s, i, t) for s, (_, ts) in enumerate(results) for i, t in enumerate(ts)]
     arrays["episode_id"] = np.array([s * per + i for s, i, _ in eps], np.int64)

@@ -30,12 +30,12 @@ from envs import mjx_model, observe
 from envs import template as tp
 from envs import truth
 from envs.camera import CameraConfig, camera_rotation
-from envs.navigation import CAMERA_HEIGHT
+from envs.navigation import CAMERA_HEIGHT, LATTICE
 from envs.render import raycast
 from envs.render_ref import render_ref
 
 WALKTHROUGH, UNSHUFFLE = 0, 1
-STEP = 0.25  # m per move
+STEP = LATTICE  # m per move: one lattice cell
 AGENT_RADIUS = 0.2
 REACH = 1.5  # m, horizontal distance from the agent's axis to an object / goal
 POINT_RADIUS = 0.3  # m, point to object box

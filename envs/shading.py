@@ -21,9 +21,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from envs.objects import TEX_CHECKER, TEX_PLAIN, TEX_STRIPES  # noqa: F401  (defined there)
 from envs.raytests import BOX, PLANE, SPHERE
 
-TEX_PLAIN, TEX_CHECKER, TEX_STRIPES = 0, 1, 2
 L_KEY = np.array([0.25, 0.5, 0.83], np.float32) / np.linalg.norm([0.25, 0.5, 0.83])
 L_FILL = np.array([-0.5, -0.3, 0.3], np.float32) / np.linalg.norm([-0.5, -0.3, 0.3])
 AMBIENT, KEY, FILL = 0.3, 0.6, 0.25

@@ -236,6 +236,25 @@ def _walkthrough(cfg: EpisodeConfig, agent, params: Params, task: E.Task, key, r
     return ws, ag, close, floor, rec
 
 
+def _passive_episode(cfg: EpisodeConfig, agent, params: AG.AgentParams, task: E.Task, key):
+    """The episode of an agent that declares it never acts (`passive`, the `null` agent):
+    the room ends as shuffled, so its stages are not run (steps, coverage and objects seen
+    are 0); the metrics are those of the shuffled start state."""
+    lay = cfg.layout()
+    goal_state = truth.metric_state(lay, task.fields, task.goal_qpos)
+    start_state = truth.metric_state(lay, task.fields, task.start_qpos)
+    m = mt.compute_metrics(goal_state, start_state, start_state)
+    state = agent.init(key)
+    _, plan = agent.plan(state, params, AG.PlanInputs())
+    zero, none = jnp.int32(0), jnp.float32(0.0)
+    return {"success": m["success"], "fixed_strict": m["fixed_strict"],
+            "misplaced": m["misplaced"], "energy_remaining": m["energy_remaining"],
+            "start_energy": m["start_energy_total"], "end_energy": m["end_energy_total"],
+            "steps_walkthrough": zero, "steps_unshuffle": zero, "steps_rearrange": zero,
+            "aligned_frames": zero, "coverage": none, "objects_seen_close": none,
+            "objects_seen": none, **plan, **agent.report(state)}
+
+
 def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key,
                 record: bool = False):
     """One episode of one room. Returns a dict of metrics and diagnostics (scalars, the keys
@@ -244,6 +263,8 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     ecfg = cfg.env()
     agent = make_agent(cfg.agent, cfg.agent_config(encoder_params is not None))
     ap = params.agent()
+    if getattr(agent, "passive", False) and not record:
+        return _passive_episode(cfg, agent, ap, task, key)
     zero3 = jnp.zeros(3, jnp.float32)
     lay = cfg.layout()
     key_walk, key_label = jax.random.split(key)

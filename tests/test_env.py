@@ -124,7 +124,7 @@ def test_pickup_and_snap_drop_fix_a_moved_object(roomr_small, fns):
     # turns exactly as the full step does
     nav_step = jax.jit(functools.partial(E.step, CFG, interactions=False))
     with pytest.raises(ValueError, match="needs an observed state"):
-        nav_step(v.replace(obs={}), A.ROTATE_LEFT, now[i])
+        nav_step(v.replace(obs=None, sim=None), A.ROTATE_LEFT, now[i])
     n = nav_step(v, A.PICKUP, now[i])
     assert not bool(n.obs.action_success) and int(n.held) == -1
     np.testing.assert_array_equal(np.asarray(n.qpos), np.asarray(v.qpos))

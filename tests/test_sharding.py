@@ -15,8 +15,8 @@ import textwrap
 
 import pytest
 from cli_helpers import TINY as TINY_STAGES
-from fake_programs import start_state_program
 
+from eval import episode as EP
 from eval import results as R
 from eval.errors import UsageError
 from eval.scale import multihost
@@ -190,7 +190,7 @@ def _host_run(out, process_index, process_count, extra=()):
                                       "2", "--out", str(out), *extra])
     cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
     ids = multihost.host_batches(len(batches_of(n, args.batch)), process_index, process_count)
-    run_batches(start_state_program(cfg), params, arrays, n, args.batch, args.seed, enc,
+    run_batches(EP.episode_program(cfg), params, arrays, n, args.batch, args.seed, enc,
                 os.path.join(str(out), "partial"), functools.partial(R.episode_rows, arrays),
                 desc="host", batch_ids=ids)
     return ids
@@ -206,8 +206,7 @@ def test_merge_runs_equals_single_run(tmp_path, env4):
     r = _eval(env4, *single, "--out", str(tmp_path / "all"), "--devices", "1")  # assembles
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "all" / "metrics.json").read_text())["eval/compile_s"] == 0
-    assert _host_run(tmp_path / "one", 0, 1) == [0, 1, 2, 3]  # one host runs every batch
-    r = _eval(env4, *single, "--out", str(tmp_path / "one"), "--devices", "1")  # assembles
+    r = _eval(env4, *single, "--out", str(tmp_path / "one"), "--devices", "2")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "all" / "episodes.csv").read_text() == \
         (tmp_path / "one" / "episodes.csv").read_text()
@@ -244,12 +243,11 @@ HOST_SCRIPT = textwrap.dedent("""
     from eval.cli.main import build_parser
     from eval.jobs.runner import batches_of, run_batches
     sys.path.insert(0, sys.argv[2])
-    from fake_programs import start_state_program
-    args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8",
+        args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8",
                                       "--batch", "2", "--out", sys.argv[1]])
     cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
     part, nb = os.path.join(args.out, "partial"), len(batches_of(n, args.batch))
-    run_batches(start_state_program(cfg), params, arrays, n, args.batch, args.seed, enc,
+    run_batches(EP.episode_program(cfg), params, arrays, n, args.batch, args.seed, enc,
                 part, functools.partial(R.episode_rows, arrays), desc="host",
                 place=sharding.placer(sharding.rooms_mesh(None)),
                 batch_ids=multihost.host_batches(nb, pidx, pcount))
@@ -267,8 +265,7 @@ def test_two_real_processes_share_a_folder(tmp_path, env4):
         port = s.getsockname()[1]
     env = dict(env4, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2")
-    procs = [subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(tmp_path / "run"),
-                               os.path.dirname(__file__)],
+    procs = [subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(tmp_path / "run")],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               env=dict(env, JAX_PROCESS_ID=str(i))) for i in (0, 1)]
     outs = [p.communicate(timeout=300) for p in procs]

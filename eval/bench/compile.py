@@ -19,7 +19,7 @@ import jax
 
 from eval.bench.episode import setup
 
-HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+HERE = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo
 
 
 def _where(eqn) -> tuple[str, str]:

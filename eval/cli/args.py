@@ -11,7 +11,7 @@ import re
 
 from eval.errors import UsageError
 
-__all__ = ["Parser", "UsageError", "positive_int", "int_at_least"]
+__all__ = ["Parser", "UsageError", "agent_help", "positive_int", "int_at_least"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -41,6 +41,15 @@ def int_at_least(name: str, low: int):
         return value
 
     return parse
+
+
+def agent_help(exclude: tuple[str, ...] = ()) -> str:
+    """The `--agent` help: the agents of `cavr_jax.registry` (a table; no JAX import)."""
+    from cavr_jax.registry import AGENTS
+
+    names = [n for n in AGENTS if n not in exclude]
+    return (f"one of {', '.join(names)} (default cavr): "
+            + "; ".join(f"{n}, {AGENTS[n].summary}" for n in names))
 
 
 def positive_int(name: str):

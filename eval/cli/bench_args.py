@@ -14,7 +14,7 @@ runs) takes the parsed arguments:
 
 from __future__ import annotations
 
-from eval.cli.args import int_at_least, positive_int
+from eval.cli.args import agent_help, int_at_least, positive_int
 
 BENCHMARKS = ("render", "step", "episode", "sweep", "compile", "matching", "encoder")
 ENCODER_BATCH = 64  # train.train_encoder.DEFAULT_BATCH (tests/test_train.py checks they agree)
@@ -110,7 +110,7 @@ def _program_options(p) -> None:
                    help="rooms per program call (32)")
     p.add_argument("--preset", default="quick", choices=("quick", "full"))
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, oracle")
+    p.add_argument("--agent", default="cavr", help=agent_help())
     p.add_argument("--split", default="test")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", default=None, help="read this dataset folder instead of generating")

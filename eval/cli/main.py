@@ -15,7 +15,7 @@ import importlib
 import os
 import sys
 
-from eval.cli.args import Parser, UsageError, int_at_least, positive_int
+from eval.cli.args import Parser, UsageError, agent_help, int_at_least, positive_int
 from eval.cli.bench_args import ENCODER_BATCH, add_bench
 
 TRAIN_EPOCHS = 100  # train.train_encoder.DEFAULT_EPOCHS (tests/test_train.py checks they agree)
@@ -32,8 +32,7 @@ def _add_dataset_args(p, episodes_default=None):
 def _add_eval_args(e, out_default, agent=True):
     _add_dataset_args(e, episodes_default=8)
     if agent:
-        e.add_argument("--agent", default="cavr", help="cavr (default), coverage, category, "
-                       "oracle or null (RoomR's do-nothing baseline)")
+        e.add_argument("--agent", default="cavr", help=agent_help())
     e.add_argument("--batch", type=positive_int("--batch"), default=8,
                    help="rooms per batch of the compiled episode program (default 8)")
     e.add_argument("--preset", default="quick", choices=("quick", "full"),
@@ -101,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
     v.add_argument("--split", default="test", help="train, val or test (default test)")
     v.add_argument("--episode", type=int, required=True, help="episode id within the split")
-    v.add_argument("--agent", default="cavr", help="cavr (default), coverage, category or oracle")
+    v.add_argument("--agent", default="cavr", help=agent_help(exclude=("null",)))
     v.add_argument("--preset", default="quick", choices=("quick", "full"),
                    help="stage lengths and frame size, as in cavr eval (default quick)")
     v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
