@@ -20,6 +20,15 @@ BENCHMARKS = ("render", "step", "episode", "sweep", "compile", "matching", "enco
 ENCODER_BATCH = 64  # train.train_encoder.DEFAULT_BATCH (tests/test_train.py checks they agree)
 
 
+def _frame_options(p) -> None:
+    """The options `cavr bench render` and `cavr bench step` share."""
+    p.add_argument("--batch", type=positive_int("--batch"), default=64)
+    p.add_argument("--resolution", type=positive_int("--resolution"), default=64)
+    p.add_argument("--reps", type=positive_int("--reps"), default=5)
+    p.add_argument("--skip-ref", action="store_true", help="skip the mjx.ray reference")
+    p.add_argument("--json", default=None, help="also write the record here")
+
+
 def add_bench(sub, leaf) -> None:
     """Adds `bench` and its benchmarks to the top-level sub-parsers `sub`; `leaf(parser,
     handler)` marks a parser as a command run by `handler`."""
@@ -30,9 +39,7 @@ def add_bench(sub, leaf) -> None:
     b = bench.add_subparsers(dest="what", required=True, metavar="BENCHMARK")
 
     r = b.add_parser("render", help="frames/s of the fast path and the mjx.ray reference")
-    r.add_argument("--batch", type=positive_int("--batch"), default=64)
-    r.add_argument("--resolution", type=positive_int("--resolution"), default=64)
-    r.add_argument("--reps", type=positive_int("--reps"), default=5)
+    _frame_options(r)
     r.add_argument("--chunks", default="1",
                    help="comma-separated fast-path chunk sizes (candidate geoms per scan step; "
                         "none = a whole type at once; pallas = the experimental one-kernel "
@@ -40,24 +47,18 @@ def add_bench(sub, leaf) -> None:
                         "tiles, pallas-shade search and shading in one kernel), each timed "
                         "with and without the scene's render capacity (the Pallas variants "
                         "with it only)")
-    r.add_argument("--skip-ref", action="store_true")
     r.add_argument("--phases", action="store_true",
                    help="instead: time the nearest-hit search and the whole render apart "
                         "(first --chunks value, with the render capacity), with XLA's cost "
                         "analysis")
-    r.add_argument("--json", default=None, help="also write the record here")
     leaf(r, "eval.bench.main:run")
 
     t = b.add_parser("step", help="room-steps/s of the env step, fast path and reference")
-    t.add_argument("--batch", type=positive_int("--batch"), default=64)
-    t.add_argument("--resolution", type=positive_int("--resolution"), default=64)
-    t.add_argument("--reps", type=positive_int("--reps"), default=5)
-    t.add_argument("--skip-ref", action="store_true")
+    _frame_options(t)
     t.add_argument("--parts", action="store_true",
                    help="also time the default step's parts apart: the observation's "
                         "render alone, the step without its render, and the "
                         "navigation-only step without its render")
-    t.add_argument("--json", default=None, help="also write the record here")
     leaf(t, "eval.bench.main:run")
 
     e = b.add_parser("episode", help="episodes/s of the episode program per device count")
