@@ -234,16 +234,16 @@ HOST_SCRIPT = textwrap.dedent("""
     import functools, os, sys, time
     from eval.scale import multihost
     pidx, pcount = multihost.initialize_from_env()  # before anything touches a backend
-    # eval.jobs.files / eval.jobs.datasets use fixed temporary and probe names, which race when two
-    # hosts claim one folder at the same instant: stagger the claims.
+    # eval.jobs.files / eval.jobs.datasets use fixed temporary and probe names, which race when
+    # two hosts claim one folder at the same instant: stagger the claims.
     time.sleep(3 * pidx)
     from eval.jobs import evaluate as ev
     from eval import results as R
     from eval.scale import sharding
     from eval.cli.main import build_parser
     from eval.jobs.runner import batches_of, run_batches
-    sys.path.insert(0, sys.argv[2])
-        args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8",
+    from eval import episode as EP
+    args = build_parser().parse_args(["eval", "--agent", "null", "--episodes", "8",
                                       "--batch", "2", "--out", sys.argv[1]])
     cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
     part, nb = os.path.join(args.out, "partial"), len(batches_of(n, args.batch))
