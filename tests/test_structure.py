@@ -123,3 +123,16 @@ def test_no_private_name_crosses_modules():
 def test_the_checks_can_fail():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_the_console_script_points_at_the_cli_main():
+    """`cavr` (pyproject's [project.scripts]) resolves to the CLI's main function."""
+    import importlib
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    module, _, attr = scripts["cavr"].partition(":")
+    main = getattr(importlib.import_module(module), attr)
+    from eval.cli.main import main as cli_main
+
+    assert main is cli_main
