@@ -109,14 +109,14 @@ def test_bench_compile_splits_the_compile_and_counts_equations(tmp_path, capsys,
         assert table[(t["file"], t["function"])] == t["equations"]
         assert t["share"] == pytest.approx(t["equations"] / total)
     assert sum(t["share"] for t in top) <= 1.0
-    # settling physics is in the program, and one of the largest of the project's own files
-    # (how many equations JAX's transformations make varies with its version)
+    # settling physics is in the program (how many equations JAX's transformations make, and
+    # so the order of the project's files, varies with its version: on a fresh jax 0.10.2
+    # physics was not among the top five files, on an older one it was first)
     per_file = collections.Counter()
     for (f, _), n in table.items():
         per_file[_own_file(f)] += n
-    assert per_file["envs/physics.py"] > 0
-    own = [f for f, _ in per_file.most_common() if f is not None]
-    assert "envs/physics.py" in own[:5], per_file.most_common(8)
+    assert per_file["envs/physics.py"] > 0 and per_file["cavr_jax/planning.py"] > 0
+    assert sum(per_file.values()) == total
     assert main(["bench", "compile", "--top", "0"]) == 2
     assert capsys.readouterr().err.strip() == ("cavr bench compile: --top must be a "
                                                "positive integer, got 0.")
