@@ -57,15 +57,6 @@ AGENTS: dict[str, AgentSpec] = {s.name: s for s in (
 )}
 
 
-def agent_names() -> tuple[str, ...]:
-    return tuple(AGENTS)
-
-
-def describe() -> str:
-    """One line per agent, for help texts."""
-    return "; ".join(f"{s.name}: {s.summary}" for s in AGENTS.values())
-
-
 def make_agent(name: str, cfg):
     """The agent called `name`, built for `cfg` (an `AgentConfig`). Raises ValueError for an
     unknown name."""

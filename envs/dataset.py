@@ -178,26 +178,19 @@ def _environ(values: dict):
 
 
 def _cpu_worker_init():
-    """Pool initializer: a check, and a fallback; `map_cpu_workers` sets the environment.
+    """Pool initializer: checks that the worker's JAX came up on the CPU only.
 
     A spawned child imports the parent's main module and then this one before the
     initializer runs, and importing this module already initialises JAX's backends
     (`envs.metrics` builds jnp constants at import), so only the environment the child was
-    started with can keep it off the GPU. Should jax have been imported without backends,
-    the platform is switched here; should a backend other than the CPU be up, this fails
-    with a clear message rather than the GPU running out of memory.
+    started with (`map_cpu_workers`) can keep it off the GPU; a worker started without it
+    fails here with a clear message rather than the GPU running out of memory.
     """
-    os.environ.update(WORKER_ENV)
     jax = sys.modules.get("jax")
-    if jax is None or jax.config.jax_platforms == WORKER_ENV["JAX_PLATFORMS"]:
-        return
-    from jax._src import xla_bridge
-
-    if not xla_bridge.backends_are_initialized():
-        jax.config.update("jax_platforms", WORKER_ENV["JAX_PLATFORMS"])
-    elif jax.default_backend() != "cpu":
-        raise RuntimeError(f"generation worker started with JAX on {jax.default_backend()}, "
-                           "not the CPU")
+    if jax is not None and jax.config.jax_platforms != WORKER_ENV["JAX_PLATFORMS"]:
+        raise RuntimeError(f"generation worker started with jax_platforms="
+                           f"{jax.config.jax_platforms!r}, not the CPU only; start workers "
+                           "through envs.dataset.map_cpu_workers")
 
 
 def worker_report(_=None) -> dict:
@@ -258,21 +251,18 @@ def generate(family: str, split: str, episodes: int | None = None, seed: int = 0
     if physics == "mjx":
         workers = 1  # one process owns the accelerator; the batch is the parallelism
     if workers > 1:  # processes that keep off the accelerator (see `map_cpu_workers`)
-        results = []
-        for r in map_cpu_workers(_work, jobs, workers):
-            results.append(r)
-            if progress:
-                progress(len(r[1]))
+        runs, place = map_cpu_workers(_work, jobs, workers), contextlib.nullcontext()
     else:
-        results = []
         # the C-physics path's few JAX computations (energies) run on the CPU here too, as in
         # the worker processes: a split is the same, array for array, on any machine and for
         # any worker count (`physics="mjx"` is meant for the accelerator)
-        with _cpu_device(physics == "c"):
-            for j in jobs:
-                results.append(_work(j))
-                if progress:
-                    progress(len(results[-1][1]))
+        runs, place = map(_work, jobs), _cpu_device(physics == "c")
+    results = []
+    with place:
+        for r in runs:
+            results.append(r)
+            if progress:
+                progress(len(r[1]))
     arrays = {k: np.stack([np.asarray(r[0][k]) for r in results]) for k in SCENE_KEYS}
     eps = [(s, i, t) for s, (_, ts) in enumerate(results) for i, t in enumerate(ts)]
     arrays["episode_id"] = np.array([s * per + i for s, i, _ in eps], np.int64)

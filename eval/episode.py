@@ -100,11 +100,15 @@ class EpisodeConfig:
         return changes.DiffCloudConfig(capacity=self.diff_capacity,
                                        feat_dim=features.DEFAULT_FEATURES.dim)
 
-    def agent_config(self, encoder: bool = True) -> AG.AgentConfig:
+    def agent_config(self) -> AG.AgentConfig:
+        # the agent computes embeddings only when it is also given the encoder's parameters
         return AG.AgentConfig(explore=self.explore(), diff=self.diff(),
                               max_entities=self.max_entities, max_goals=self.max_goals,
-                              match_method=self.match_method,
-                              use_encoder=self.use_encoder and encoder)
+                              match_method=self.match_method, use_encoder=self.use_encoder)
+
+    def make_agent(self):
+        """The agent of `cavr_jax.registry` this config names, built for it."""
+        return make_agent(self.agent, self.agent_config())
 
     def needs(self) -> tuple[str, ...]:
         """What the agent's registry entry asks the episode to hand over."""
@@ -236,6 +240,13 @@ def _walkthrough(cfg: EpisodeConfig, agent, params: Params, task: E.Task, key, r
     return ws, ag, close, floor, rec
 
 
+def _roomr_metrics(m: dict) -> dict:
+    """The episode's RoomR result keys from `envs.metrics.compute_metrics`'s output."""
+    return {"success": m["success"], "fixed_strict": m["fixed_strict"],
+            "misplaced": m["misplaced"], "energy_remaining": m["energy_remaining"],
+            "start_energy": m["start_energy_total"], "end_energy": m["end_energy_total"]}
+
+
 def _passive_episode(cfg: EpisodeConfig, agent, params: AG.AgentParams, task: E.Task, key):
     """The episode of an agent that declares it never acts (`passive`, the `null` agent):
     the room ends as shuffled, so its stages are not run (steps, coverage and objects seen
@@ -247,10 +258,7 @@ def _passive_episode(cfg: EpisodeConfig, agent, params: AG.AgentParams, task: E.
     state = agent.init(key)
     _, plan = agent.plan(state, params, AG.PlanInputs())
     zero, none = jnp.int32(0), jnp.float32(0.0)
-    return {"success": m["success"], "fixed_strict": m["fixed_strict"],
-            "misplaced": m["misplaced"], "energy_remaining": m["energy_remaining"],
-            "start_energy": m["start_energy_total"], "end_energy": m["end_energy_total"],
-            "steps_walkthrough": zero, "steps_unshuffle": zero, "steps_rearrange": zero,
+    return {**_roomr_metrics(m), "steps_walkthrough": zero, "steps_unshuffle": zero, "steps_rearrange": zero,
             "aligned_frames": zero, "coverage": none, "objects_seen_close": none,
             "objects_seen": none, **plan, **agent.report(state)}
 
@@ -261,7 +269,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     of `eval.results`); with `record` (static) also a dict of per-step records for figures
     (`eval.jobs.visualize`)."""
     ecfg = cfg.env()
-    agent = make_agent(cfg.agent, cfg.agent_config(encoder_params is not None))
+    agent = cfg.make_agent()
     ap = params.agent()
     if getattr(agent, "passive", False) and not record:
         return _passive_episode(cfg, agent, ap, task, key)
@@ -314,10 +322,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     m = mt.compute_metrics(goal_state, start_state, E.final_metric_states(ecfg, us))
     valid_obj = task.fields["obj_valid"]
     out = {
-        "success": m["success"], "fixed_strict": m["fixed_strict"],
-        "misplaced": m["misplaced"], "energy_remaining": m["energy_remaining"],
-        "start_energy": m["start_energy_total"], "end_energy": m["end_energy_total"],
-        "steps_walkthrough": ws.steps, "steps_unshuffle": unshuffle_steps,
+        **_roomr_metrics(m), "steps_walkthrough": ws.steps, "steps_unshuffle": unshuffle_steps,
         "steps_rearrange": rearrange_steps, "aligned_frames": aligned.sum(),
         "coverage": _coverage(floor, task),
         "objects_seen_close": jnp.sum(valid_obj & (close <= params.epsilon_d))
@@ -349,7 +354,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
 
 def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key):
     """The walkthrough stage alone (for exploration studies): ground-truth diagnostics."""
-    agent = make_agent(cfg.agent, cfg.agent_config(False))
+    agent = cfg.make_agent()
     ws, _, close, floor, _ = _walkthrough(cfg, agent, params, task, key, False)
     valid = task.fields["obj_valid"]
     seen = jnp.isfinite(close) & valid
