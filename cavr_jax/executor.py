@@ -82,7 +82,8 @@ def exec_step(ag: AgentState, ex: ExecState, obs, nav_budget, cfg: ExploreConfig
     phase = ex.phase
     picked = (ex.last_action == A.PICKUP) & ok
     pick_failed = (ex.last_action == A.PICKUP) & ~ok
-    dropped = (ex.last_action == A.DROP) & ok
+    # a drop that does not snap to the goal fails but still empties the hand (RoomR's rule)
+    dropped = (ex.last_action == A.DROP) & (ok | ~holding)
     opened = (ex.last_action == A.OPEN_CLOSE)
     retry = pick_failed & (ex.tries + 1 < PICK_TRIES)
     tried = jnp.where(pick_failed, ex.tried.at[pos[0], pos[1]].set(True), ex.tried)
@@ -125,6 +126,6 @@ def exec_step(ag: AgentState, ex: ExecState, obs, nav_budget, cfg: ExploreConfig
     point = jnp.where(give_up, front, target)
     action = jnp.where(finished | ex.done, A.DONE, action).astype(jnp.int32)
     new = ExecState(ex.pick, ex.place, ex.valid, goal, phase, goal_steps, action,
-                    ex.done | finished, ex.picked + picked, ex.placed + dropped,
+                    ex.done | finished, ex.picked + picked, ex.placed + (dropped & ok),
                     ex.opened + (opened & ok), tried, tries)
     return ag._replace(last_action=action), new, action, point.astype(jnp.float32)

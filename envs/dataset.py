@@ -21,11 +21,13 @@ import zipfile
 import numpy as np
 
 from envs import fields as fl
+from envs.interaction import RULES
 from envs import template as tp
 from envs.scene import generate_scene
-from envs.tasks import SceneTasks, change_slot
+from envs.tasks import REJECTIONS, SceneTasks, change_slot
 
-GENERATOR_VERSION = "1.2"  # 1.2: mrmir change counts cycle over apartments
+GENERATOR_VERSION = "2.0"  # 2.0: tasks feasible under the env's RoomR 2023 rules
+# 1.2: mrmir change counts cycle over apartments
 FAMILIES = ("roomr", "mrmir")
 SPLITS = ("train", "val", "test")
 SCENES = {"roomr": {"train": 80, "val": 20, "test": 20},
@@ -38,7 +40,10 @@ SCENE_KEYS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_rbound", 
 MAX_RECTS = 8
 REACH_GRID = 96  # lattice cells per side of the stored reachable-floor mask (x = 0.25 i)
 EPISODE_KEYS = ("episode_id", "scene_index", "episode_index", "start_qpos", "agent_start",
-                "moved", "open_changed", "start_energy", "explore_budget", "nav_budget")
+                "moved", "open_changed", "start_energy", "explore_budget", "nav_budget",
+                "open_toggle", "rejected")
+# open_toggle (E, O): the openness OPEN_CLOSE toggles to; rejected (E, len(REJECTIONS)): the
+# draws each reason turned down before the episode's task was kept
 
 
 class DatasetError(ValueError):
@@ -121,7 +126,13 @@ def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int
             if physics == "mjx" and tasks:
                 todo = [i for i in episode_indices if i in tasks and not tasks[i].mjx]
                 q, ok = _mjx_settle(family, f, rects, [tasks[i].start_qpos for i in todo])
+                goal_reach = st.reachable(st.goal_qpos)[2]
                 for i, qi, oki in zip(todo, q, ok):
+                    if oki:  # the re-settled start must still be undoable under the rules
+                        xs, ys, reach = st.reachable(qi)
+                        cells = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1)
+                        oki = not st.undo_fails(qi, tasks[i].moved, tasks[i].open_changed,
+                                                cells[reach & goal_reach])
                     if oki:
                         tasks[i].start_qpos, tasks[i].mjx = qi, True
                     else:
@@ -275,13 +286,20 @@ def generate(family: str, split: str, episodes: int | None = None, seed: int = 0
     arrays["start_energy"] = np.array([t.start_energy for *_, t in eps])
     arrays["explore_budget"] = np.array([t.explore_budget for *_, t in eps], np.int32)
     arrays["nav_budget"] = np.array([t.nav_budget for *_, t in eps], np.int32)
+    arrays["open_toggle"] = np.stack([t.open_toggle for *_, t in eps]).astype(np.float32)
+    arrays["rejected"] = np.array([[t.rejected.get(k, 0) for k in REJECTIONS]
+                                   for *_, t in eps], np.int32).reshape(len(eps), len(REJECTIONS))
     for k, v in arrays.items():
         if v.dtype == np.float64:
             arrays[k] = v.astype(np.float32)
     manifest = {
-        "generator_version": GENERATOR_VERSION, "family": family, "split": split,
+        "generator_version": GENERATOR_VERSION, "rules": RULES, "family": family,
+        "split": split,
         "seed": int(seed), "num_episodes": int(n), "num_scenes": len(jobs), "physics": physics,
         "template_sha256": hashlib.sha256(tp.template_xml(family).encode()).hexdigest(),
+        "rejections": list(REJECTIONS),
+        "draws": {"kept": int(n), **{k: int(arrays["rejected"][:, j].sum())
+                                     for j, k in enumerate(REJECTIONS)}},
     }
     return arrays, manifest
 
@@ -325,6 +343,12 @@ def load(path: str) -> tuple[dict, dict]:
         raise DatasetError(f"'{man_path}' is missing or is not a cavr dataset manifest.") from None
     if family not in FAMILIES:
         raise DatasetError(f"'{man_path}' names unknown dataset '{family}'.")
+    made = manifest.get("generator_version")
+    if made != GENERATOR_VERSION or manifest.get("rules") != RULES:
+        raise DatasetError(f"'{path}' was made by generator {made or 'of unknown version'} for "
+                           f"rules {manifest.get('rules') or 'before ' + RULES}, but this "
+                           f"version needs generator {GENERATOR_VERSION} ({RULES} rules); "
+                           "regenerate it.")
     try:
         with open(npz_path, "rb") as fh:
             data = fh.read()

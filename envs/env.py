@@ -7,11 +7,13 @@ poses the next step reuses) is `State.sim`, a `SimFrame`. Everything is
 fixed-shape: a room that is done idles (every action a no-op), out-of-range actions are a
 no-op that reports failure, and no branch depends on a traced value.
 
-Physics: interactions are kinematic inside the step (a dropped object is placed resting on
-the surface found by a downward ray, keeping its yaw); the episode program settles the room
-with batched `mjx.step` (`envs.physics.settle`) once at the end of the unshuffle stage,
-before the metrics. Putting physics inside every step would make every room of a batch pay
-for it on every step.
+Interactions follow RoomR 2023's rules (`envs.interaction`, docs/CONVENTIONS.md) and are
+kinematic inside the step: a picked-up object leaves the room for the hand, a snapped one
+goes to its goal pose, any other drop falls straight down from the hand onto what is below.
+The episode program then settles the whole room with batched `mjx.step` (`settle_state`)
+once, at the end of the unshuffle stage, before the metrics: every object but the held one
+is free, so a fallen object can tip, slide and knock others. Putting physics inside every
+step would make every room of a batch pay for it on every step.
 """
 
 from __future__ import annotations
@@ -27,19 +29,15 @@ from envs.quiet_mjx import mjx
 
 from envs import actions as A
 from envs import mjx_model, observe
-from envs import template as tp
+from envs import interaction as rules
 from envs import truth
-from envs.camera import CameraConfig, camera_rotation
+from envs.camera import CameraConfig
 from envs.navigation import CAMERA_HEIGHT, LATTICE
-from envs.render import raycast
 from envs.render_ref import render_ref
 
 WALKTHROUGH, UNSHUFFLE = 0, 1
 STEP = LATTICE  # m per move: one lattice cell
 AGENT_RADIUS = 0.2
-REACH = 1.5  # m, horizontal distance from the agent's axis to an object / goal
-POINT_RADIUS = 0.3  # m, point to object box
-SNAP_RADIUS = 0.5  # m, drop point to goal centre for RoomR's snap
 PITCH_MIN, PITCH_MAX = -2, 1  # in 30 degree steps: -60 .. +30 degrees
 BAND = (0.03, 1.8)  # heights at which geometry blocks the agent's disc
 
@@ -94,6 +92,7 @@ class Task:
     goal_qpos: jax.Array
     start_qpos: jax.Array
     agent_start: jax.Array  # (3,) int32 lattice i, j, heading
+    open_toggle: jax.Array  # (O,) the openness (qpos units) OPEN_CLOSE toggles to from the start
 
 
 @struct.dataclass
@@ -125,8 +124,7 @@ class State:
     pitch: jax.Array  # () int32, -2..1 (multiples of 30 deg)
     stage: jax.Array  # () int32
     held: jax.Array  # () int32, object slot or -1
-    held_quat: jax.Array  # (4,) orientation of the held object when picked up
-    placed: jax.Array  # (N,) bool, objects put down without the snap (settled at the end)
+    broken: jax.Array  # (N,) bool, objects broken by a fall (energy 1, no longer pickupable)
     steps: jax.Array  # () int32
     done: jax.Array  # () bool
     success: jax.Array  # () bool, whether the last action succeeded (True after a reset)
@@ -140,16 +138,11 @@ class State:
 
 @functools.lru_cache(maxsize=None)
 def _static(family: str):
-    m, lay = tp.template_model(family)
-    geom_obj = np.full(m.ngeom, -1)
-    for i, parts in enumerate(lay.obj_parts):
-        geom_obj[parts] = i
-    geom_open = np.full(m.ngeom, -1)
-    geom_open[lay.openable_geoms] = np.arange(lay.num_openables)
+    lay, geom_obj, geom_open = rules.slot_maps(family)
     blockers = np.concatenate([lay.walls, lay.boxes, lay.openable_geoms, lay.obj_collision])
-    park = tp.OBJ_PARK + np.arange(lay.cap.objects)[:, None] * np.array([3.0, 0, 0])
     return {"lay": lay, "geom_obj": geom_obj, "geom_open": geom_open, "blockers": blockers,
-            "mx": mjx_model.template(family), "park": park.astype(np.float32)}
+            "mx": mjx_model.template(family), "park": rules.park_positions(family),
+            "breakable": rules.breakable_families()}
 
 
 def pose_of(xy, heading, pitch) -> jax.Array:
@@ -208,9 +201,8 @@ def reset(cfg: EnvConfig, task: Task, stage, observe_now: bool = True) -> State:
     qpos = jnp.where(stage == WALKTHROUGH, task.goal_qpos, task.start_qpos)
     s = State(task=task, qpos=qpos, xy=task.agent_start[:2].astype(jnp.float32) * 0.25,
               heading=task.agent_start[2].astype(jnp.int32), pitch=jnp.int32(0), stage=stage,
-              held=jnp.int32(-1), held_quat=jnp.array([1.0, 0, 0, 0], jnp.float32),
-              placed=jnp.zeros(lay.cap.objects, bool), steps=jnp.int32(0),
-              done=jnp.bool_(False), success=jnp.bool_(True), obs=None, sim=None)
+              held=jnp.int32(-1), broken=jnp.zeros(lay.cap.objects, bool), steps=jnp.int32(0), done=jnp.bool_(False), success=jnp.bool_(True), obs=None,
+              sim=None)
     return observed(cfg, s) if observe_now else s
 
 
@@ -236,36 +228,6 @@ def _blocked(cfg: EnvConfig, state: State, xy, kin=None) -> jax.Array:
     return jnp.any(live & band & (jnp.sum(d * d, -1) < AGENT_RADIUS ** 2))
 
 
-def _point_box_distance(p, centre, rot, half):
-    local = jnp.einsum("...ji,...j->...i", rot, p - centre)
-    return jnp.linalg.norm(jnp.maximum(jnp.abs(local) - half, 0.0), axis=-1)
-
-
-def _in_view(cam, pose, xpos, xmat, table, groups, cfg: EnvConfig):
-    """For each group `(centres (K, 3), geom_map (G,), radius (K,))`, a (K,) bool: the
-    centre of slot k is in the camera's field of view and the ray to it first meets slot k
-    itself (or nothing before reaching it). All groups' rays are cast in one `raycast` (one
-    origin). Independent of resolution."""
-    centres = jnp.concatenate([c for c, _, _ in groups])
-    v = centres - cam
-    dist = jnp.linalg.norm(v, axis=-1)
-    dirs = v / jnp.maximum(dist, 1e-6)[:, None]
-    t, gid = raycast(xpos, xmat, table, cam, dirs, chunk=cfg.ray_chunk)
-    local = v @ camera_rotation(pose)  # camera axes: right, up, backward
-    half_fov = jnp.tan(jnp.deg2rad(cfg.camera.fovy_deg) / 2)
-    ahead = -local[:, 2]
-    in_fov = (ahead > 0) & (jnp.abs(local[:, 0]) <= half_fov * ahead) & (
-        jnp.abs(local[:, 1]) <= half_fov * ahead)
-    out, start = [], 0
-    for c, geom_map, radius in groups:
-        sl = slice(start, start + c.shape[0])
-        owner = jnp.where(gid[sl] >= 0, jnp.asarray(geom_map)[jnp.maximum(gid[sl], 0)], -1)
-        clear = (owner == jnp.arange(c.shape[0])) | (t[sl] >= dist[sl] - radius)
-        out.append(clear & in_fov[sl])
-        start += c.shape[0]
-    return out
-
-
 def _visible_slots(geom_id, geom_map, n):
     """(n,) bool: slot k owns some pixel of the frame."""
     slot = jnp.asarray(geom_map)[jnp.maximum(geom_id.reshape(-1), 0)]
@@ -274,80 +236,64 @@ def _visible_slots(geom_id, geom_map, n):
 
 
 def _interact(cfg: EnvConfig, state: State, action, point, interact, xpos, xmat):
-    """PICKUP, DROP and OPEN_CLOSE of one step: (qpos, held, held_quat, placed, ok)."""
+    """PICKUP, DROP and OPEN_CLOSE of one step, by the rules of `envs.interaction`:
+    (qpos, held, broken, ok)."""
     st = _static(cfg.family)
-    lay = st["lay"]
+    lay, fam = st["lay"], cfg.family
     f = state.task.fields
-    # Object boxes and what is visible in the current frame.
-    cam = jnp.array([state.xy[0], state.xy[1], CAMERA_HEIGHT])
-    pos, quat = truth.object_poses(lay, state.qpos)
-    rot = truth.quat_to_mat(quat)
-    half = f["obj_half"]
-    table = observe.room_table(cfg.family, f, cfg.render_capacity)
-    og = jnp.asarray(lay.openable_geoms)
+    table = observe.room_table(fam, f, cfg.render_capacity)
     pose = pose_of(state.xy, state.heading, state.pitch)
-    top = pos + jnp.einsum("nij,j->ni", rot, jnp.array([0.0, 0.0, 0.8])) * half[:, 2:3]
-    centre_seen, top_seen, vis_open = _in_view(
-        cam, pose, xpos, xmat, table,
-        [(pos, st["geom_obj"], jnp.max(half, -1)), (top, st["geom_obj"], 0.2 * half[:, 2]),
-         (xpos[og], st["geom_open"], jnp.max(f["geom_size"][og], -1))], cfg)
-    vis_obj = centre_seen | top_seen
-    # ... or some pixel of the current frame shows it
-    gid = state.sim.geom_id
-    vis_obj = vis_obj | _visible_slots(gid, st["geom_obj"], lay.cap.objects)
-    vis_open = vis_open | _visible_slots(gid, st["geom_open"], lay.num_openables)
-
-    # PICKUP: nearest visible object within reach of the agent and near the point.
-    d_pt = _point_box_distance(point, pos, rot, half)
-    cand = (f["obj_valid"] & vis_obj & (d_pt <= POINT_RADIUS)
-            & (jnp.linalg.norm(pos[:, :2] - state.xy, axis=-1) <= REACH + jnp.max(half, -1)))
-    pick = jnp.argmin(jnp.where(cand, d_pt, jnp.inf))
-    pick_ok = interact & (action == A.PICKUP) & (state.held < 0) & jnp.any(cand)
-    adr = jnp.asarray(lay.obj_qpos)
-    qpos = state.qpos
-    park_q = jnp.concatenate([jnp.asarray(st["park"])[pick], quat[pick]])
-    qpos = jnp.where(pick_ok, qpos.at[adr[pick] + jnp.arange(7)].set(park_q), qpos)
-    held = jnp.where(pick_ok, pick, state.held)
-    held_quat = jnp.where(pick_ok, quat[pick], state.held_quat)
-
-    # DROP: snap to the goal pose, or rest on the surface below the point.
     h = jnp.maximum(state.held, 0)
     goal_pos, goal_quat = truth.object_poses(lay, state.task.goal_qpos)
     gp = goal_pos[h]
-    to_goal = gp - cam
-    dist_goal = jnp.linalg.norm(to_goal)
-    t_goal, _ = raycast(xpos, xmat, table, cam, (to_goal / jnp.maximum(dist_goal, 1e-6))[None],
-                        chunk=cfg.ray_chunk)
-    goal_visible = t_goal[0] >= dist_goal - jnp.max(half[h]) - 0.05
-    snap = ((jnp.linalg.norm(point - gp) <= SNAP_RADIUS) & goal_visible
-            & (jnp.linalg.norm(gp[:2] - cam[:2]) <= REACH))
-    t_down, _ = raycast(xpos, xmat, table, point + jnp.array([0.0, 0.0, 0.05]),
-                        jnp.array([[0.0, 0.0, -1.0]]), chunk=cfg.ray_chunk)
-    surface_z = point[2] + 0.05 - t_down[0]
-    rest = jnp.concatenate([jnp.array([point[0], point[1], surface_z + half[h, 2] + 0.002]),
-                            state.held_quat])
-    place_ok = (jnp.isfinite(t_down[0]) & (t_down[0] < 2.0)
-                & (jnp.linalg.norm(point[:2] - cam[:2]) <= REACH))
-    drop_ok = interact & (action == A.DROP) & (state.held >= 0) & (snap | place_ok)
-    dropped_q = jnp.where(snap, jnp.concatenate([gp, goal_quat[h]]), rest)
-    qpos = jnp.where(drop_ok, qpos.at[adr[h] + jnp.arange(7)].set(dropped_q), qpos)
-    placed = jnp.where(drop_ok, state.placed.at[h].set(~snap), state.placed)
-    held = jnp.where(drop_ok, -1, held)
+    # every sight ray of the step in one cast: objects, openables and the held object's goal
+    targets, owner, slack = rules.sight_targets(fam, f, state.qpos, xpos)
+    g_t, g_o, g_s = rules.goal_ray(gp, f["obj_half"][h])
+    all_t = jnp.concatenate([targets, g_t])
+    sight = rules.in_sight(xpos, xmat, table, pose[:3], all_t, jnp.concatenate([owner, g_o]),
+                           jnp.concatenate([slack, g_s]), fam, chunk=cfg.ray_chunk)
+    frame = rules.in_frame(pose, all_t, cfg.camera.fovy_deg)
+    seen_obj, seen_open = rules.seen_slots(fam, sight[:-1], frame[:-1])
+    # ... or some pixel of the current frame shows it
+    gid = state.sim.geom_id
+    seen_obj = seen_obj | _visible_slots(gid, st["geom_obj"], lay.cap.objects)
+    seen_open = seen_open | _visible_slots(gid, st["geom_open"], lay.num_openables)
+    adr = jnp.asarray(lay.obj_qpos)
 
-    # OPEN_CLOSE: toggle the openable at the point between its current and goal openness.
-    o_half = f["geom_size"][og]
-    d_open = _point_box_distance(point, xpos[og], xmat[og], o_half)
-    o_cand = (f["open_valid"] & vis_open & (d_open <= POINT_RADIUS)
-              & (jnp.linalg.norm(xpos[og][:, :2] - state.xy, axis=-1)
-                 <= REACH + jnp.max(o_half, -1)))
-    k = jnp.argmin(jnp.where(o_cand, d_open, jnp.inf))
+    # PICKUP: the seen, reachable, unbroken object nearest the point goes into the hand
+    any_pick, pick = rules.pickup_choice(fam, f, state.qpos, state.xy, point,
+                                         seen_obj & ~state.broken)
+    pick_ok = interact & (action == A.PICKUP) & (state.held < 0) & any_pick
+    park_q = jnp.concatenate([jnp.asarray(st["park"])[pick], rules.held_quat(state.heading)])
+    qpos = jnp.where(pick_ok, state.qpos.at[adr[pick] + jnp.arange(7)].set(park_q), state.qpos)
+    held = jnp.where(pick_ok, pick, state.held)
+
+    # DROP: RoomR's snap to the goal pose; else the object falls from the hand (and the
+    # action fails, as RoomR's drop_held_object_with_snap does), breaking if it is fragile
+    # and lands hard enough
+    snap = rules.snap_ok(pose, point, gp, sight[-1], cfg.camera.fovy_deg)
+    quat = rules.held_quat(state.heading)
+    half = f["obj_half"][h]
+    hand = rules.hand_position(xpos, xmat, table, pose, half, quat, chunk=cfg.ray_chunk)
+    fallen, fall = rules.fall_rest(xpos, xmat, table, hand, quat, half, chunk=cfg.ray_chunk)
+    drop = interact & (action == A.DROP) & (state.held >= 0)
+    dropped_q = jnp.where(snap, jnp.concatenate([gp, goal_quat[h]]), fallen)
+    qpos = jnp.where(drop, qpos.at[adr[h] + jnp.arange(7)].set(dropped_q), qpos)
+    held = jnp.where(drop, -1, held)
+    mass = f["body_mass"][jnp.asarray(lay.obj_bodies)[h]]
+    broke = drop & ~snap & rules.breaks(f["obj_family"][h], mass, fall,
+                                        jnp.asarray(st["breakable"]))
+    broken = state.broken.at[h].set(state.broken[h] | broke)
+
+    # OPEN_CLOSE: RoomR 2023's toggle of the seen, reachable openable nearest the point
+    any_open, k = rules.open_choice(fam, f, xpos, xmat, state.xy, point, seen_open)
     oq = jnp.asarray(lay.openable_qpos)[k]
-    cur, goal, start = state.qpos[oq], state.task.goal_qpos[oq], state.task.start_qpos[oq]
-    target = jnp.where(jnp.abs(cur - goal) > 1e-6, goal, start)
-    open_ok = interact & (action == A.OPEN_CLOSE) & jnp.any(o_cand)
+    target = rules.open_target(state.qpos[oq], state.task.open_toggle[k],
+                               state.task.start_qpos[oq])
+    open_ok = interact & (action == A.OPEN_CLOSE) & any_open
     qpos = jnp.where(open_ok, qpos.at[oq].set(target), qpos)
 
-    return qpos, held, held_quat, placed, pick_ok | drop_ok | open_ok
+    return qpos, held, broken, pick_ok | (drop & snap) | open_ok
 
 
 def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True,
@@ -382,10 +328,10 @@ def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True,
     pitch = jnp.where(look_ok, new_pitch, state.pitch)
 
     if interactions:
-        qpos, held, held_quat, placed, handled = _interact(cfg, state, action, point, interact,
+        qpos, held, broken, handled = _interact(cfg, state, action, point, interact,
                                                            xpos, xmat)
     else:  # a navigation-only stage: no visibility or drop rays in its program
-        qpos, held, held_quat, placed = state.qpos, state.held, state.held_quat, state.placed
+        qpos, held, broken = state.qpos, state.held, state.broken
         handled = jnp.bool_(False)
 
     done_now = active & (action == A.DONE)
@@ -394,7 +340,7 @@ def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True,
                               & active | look_ok | handled | done_now)
     heading = jnp.where(valid_action, heading, state.heading)
     new = state.replace(qpos=qpos, xy=xy, heading=heading, pitch=pitch, held=held,
-                        held_quat=held_quat, placed=placed,
+                        broken=broken,
                         steps=state.steps + active.astype(jnp.int32),
                         done=state.done | done_now, success=success)
     return observed(cfg, new) if observe_now else new.replace(obs=None, sim=None)
@@ -414,9 +360,11 @@ def tasks_from_dataset(arrays: dict, rows) -> Task:
     fields["nav_budget"] = jnp.asarray(arrays["nav_budget"][rows], jnp.int32)
     fields["explore_budget"] = jnp.asarray(arrays["explore_budget"][rows], jnp.int32)
     fields["obj_family"] = jnp.asarray(arrays["obj_family"][s], jnp.int32)
+    toggle = arrays["open_toggle"][rows] * arrays["open_qmax"][s]  # openness -> qpos units
     return Task(fields=fields, goal_qpos=jnp.asarray(arrays["goal_qpos"][s], jnp.float32),
                 start_qpos=jnp.asarray(arrays["start_qpos"][rows], jnp.float32),
-                agent_start=jnp.asarray(arrays["agent_start"][rows], jnp.int32))
+                agent_start=jnp.asarray(arrays["agent_start"][rows], jnp.int32),
+                open_toggle=jnp.asarray(toggle, jnp.float32))
 
 
 def two_phase(cfg: EnvConfig, task: Task) -> tuple[State, State]:
@@ -424,25 +372,43 @@ def two_phase(cfg: EnvConfig, task: Task) -> tuple[State, State]:
     return reset(cfg, task, WALKTHROUGH), reset(cfg, task, UNSHUFFLE)
 
 
+def hand_pose(cfg: EnvConfig, state: State) -> jax.Array:
+    """(7,) position and orientation of the object in the hand (`envs.interaction.hand_position`;
+    meaningful while `state.held >= 0`). Held objects are not drawn: the frame shows the room."""
+    f = state.task.fields
+    xpos, xmat = kinematics(cfg, f, state.qpos)
+    table = observe.room_table(cfg.family, f, cfg.render_capacity)
+    half = f["obj_half"][jnp.maximum(state.held, 0)]
+    quat = rules.held_quat(state.heading)
+    p = rules.hand_position(xpos, xmat, table, pose_of(state.xy, state.heading, state.pitch),
+                            half, quat, chunk=cfg.ray_chunk)
+    return jnp.concatenate([p, quat])
+
+
 def final_metric_states(cfg: EnvConfig, state: State) -> dict:
-    """The metrics' dict at the end of an episode (held objects count as missing)."""
+    """The metrics' dict at the end of an episode: an object still held is scored at its pose
+    in the hand (`hand_pose`), as RoomR scores the pose AI2-THOR reports for it; a broken
+    object has energy 1 (RoomR's `broken`)."""
     lay = _static(cfg.family)["lay"]
-    held = jnp.arange(lay.cap.objects) == state.held
-    return truth.metric_state(lay, state.task.fields, state.qpos, held=held)
+    adr = jnp.asarray(lay.obj_qpos)[jnp.maximum(state.held, 0)] + jnp.arange(7)
+    qpos = jnp.where(state.held >= 0, state.qpos.at[adr].set(hand_pose(cfg, state)), state.qpos)
+    return truth.metric_state(lay, state.task.fields, qpos, broken=state.broken)
 
 
 def settle_state(cfg: EnvConfig, state: State, steps: int = 300) -> State:
-    """Settles the objects put down without the snap (batched `mjx.step`; vmap over rooms).
+    """The room after `steps` of physics (batched `mjx.step`; vmap over rooms), every object
+    free but the one in the hand: a fallen object tips or slides and can knock others off a
+    surface, as RoomR's physics moves them. Drawers and doors hold their openness. When the
+    room does not come to rest validly (`envs.physics.settle`) it is left as it was.
 
-    The episode program calls this once at the end of the unshuffle stage; objects snapped
-    to their goal and objects never touched stay exactly where they are.
+    The episode program calls this once, at the end of the unshuffle stage.
     """
     from envs import physics
 
     st = _static(cfg.family)
-    active = state.placed & state.task.fields["obj_valid"]
+    active = state.task.fields["obj_valid"] & (jnp.arange(st["lay"].cap.objects) != state.held)
     q, ok, _ = physics.settle(cfg.family, st["mx"], state.task.fields, state.qpos, active, steps)
-    return state.replace(qpos=jnp.where(ok, q, state.qpos), placed=jnp.zeros_like(state.placed))
+    return state.replace(qpos=jnp.where(ok, q, state.qpos))
 
 
 def batched(cfg: EnvConfig):

@@ -6,6 +6,7 @@ in; under `jax.vmap` over episodes it is a batch of rooms served by one compiled
 
 from __future__ import annotations
 
+import copy
 import functools
 
 import jax
@@ -25,7 +26,14 @@ MODEL_FIELDS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_rbound"
 @functools.lru_cache(maxsize=None)
 def template(family: str) -> mjx.Model:
     """The family's template on the default device (cached; safe to call inside a trace)."""
-    m, _ = tp.template_model(family)
+    m, lay = tp.template_model(family)
+    m = copy.copy(m)
+    # An object's mass is its collision box's, centred on the object's frame: what MuJoCo's
+    # compiler gives every scene (`template_xml` with the scene's fields). The bare template's
+    # placeholder geoms would put its inertial frame 30 m below the body, and the body's
+    # inertial frame is not among the per-scene fields, so set it here.
+    m.body_ipos[lay.obj_bodies] = 0.0
+    m.body_iquat[lay.obj_bodies] = (1.0, 0.0, 0.0, 0.0)
     with jax.ensure_compile_time_eval():
         return mjx.put_model(m)
 

@@ -5,9 +5,12 @@ see `change_slot`) moves `1 + floor(5 i / 50)` objects when no openable is chang
 `i` in a scene with openables it changes one openness (by more than 0.2) and moves
 `floor(5 i / 50)` objects, so total changes are uniform on 1..5 over a scene's 50 slots.
 A moved object goes to another free place on a support surface (for `mrmir` possibly in
-another room). A task is redrawn when physics does not settle, when a changed object cannot
-be seen from any reachable agent pose (in the goal or in the start state), or when its start
-energy is 0.
+another room). A task is redrawn (`REJECTIONS` names why, and `Task.rejected` counts the
+draws each reason turned down) when a move finds no free place, when physics does not settle,
+when the start and goal states share no reachable cell, when some change cannot be undone
+under the env's own rules from a reachable pose (`envs.feasible`: PICKUP of a moved object
+in the start state, its snap DROP in the goal configuration, OPEN_CLOSE of a changed
+openable), or when its start energy is 0.
 """
 
 from __future__ import annotations
@@ -25,12 +28,15 @@ from envs import template as tp
 from envs import truth
 from envs.scene import Scene, try_place, yaw_half_extents
 from envs.settle import Settler
-from envs.visibility import body_visible
+from envs.feasible import Feasibility
 
 MIN_OPEN_DELTA = 0.25  # RoomR never changes openness by less than 0.2; keep clear of it
 AREA_BINS = (10.0, 60.0, 150.0, 300.0)
 EXPLORE_BUDGET = (50, 200, 300, 500, 800)
 NAV_BUDGET = (50, 80, 100, 200, 300)
+# why a draw is turned down, in the order the generator checks
+REJECTIONS = ("no_place", "settle", "no_shared_cell", "pickup", "snap", "open_close",
+              "zero_energy")
 
 
 def budgets(family: str, area: float) -> tuple[int, int]:
@@ -70,7 +76,33 @@ class Task:
     explore_budget: int
     nav_budget: int
     redraws: int
+    open_toggle: np.ndarray = None  # (O,) openness OPEN_CLOSE toggles to (`toggle_openness`)
+    rejected: dict = dataclasses.field(default_factory=dict)  # REJECTIONS -> draws turned down
     mjx: bool = False  # settled by batched mjx.step (generator option)
+
+
+def truth_openness(lay, fields, qpos) -> np.ndarray:
+    """(O,) openness in [0, 1] of every openable slot (0 for unused ones)."""
+    qmax = np.asarray(fields["open_qmax"], float)
+    q = np.asarray(qpos, float)[lay.openable_qpos]
+    return np.where(np.asarray(fields["open_valid"], bool), q / np.where(qmax == 0, 1, qmax), 0.0)
+
+
+def toggle_openness(rng, goal, start, valid) -> np.ndarray:
+    """(O,) float32 the second openness of RoomR 2023's open/close toggle (`tasks.py`,
+    `UnshuffleTask`): a changed openable's goal openness; for an unchanged one a uniform draw
+    from [0, o - d] and [o + d, 1] (o its openness, d = `MIN_OPEN_DELTA`, RoomR's 0.2 with a
+    margin), each part in proportion to its length."""
+    out = np.zeros(len(goal), np.float32)
+    for k in np.flatnonzero(np.asarray(valid, bool)):
+        o = float(start[k])
+        if abs(goal[k] - o) > 1e-6:
+            out[k] = goal[k]
+            continue
+        lo, hi = max(o - MIN_OPEN_DELTA, 0.0), max(1.0 - (o + MIN_OPEN_DELTA), 0.0)
+        u = rng.uniform(0.0, lo + hi)
+        out[k] = u if u < lo else o + MIN_OPEN_DELTA + (u - lo)
+    return out
 
 
 @functools.lru_cache(maxsize=None)
@@ -105,6 +137,7 @@ class SceneTasks:
         self.goal_valid, self.goal_reason = res.valid, res.reason
         self.goal_qpos = res.qpos
         self.obj_surface = np.array(scene.obj_surface)
+        self.feasible = Feasibility(self.family, fields)
 
     # --- geometry of a configuration -------------------------------------------------------
     def _obstacles(self, data: mujoco.MjData) -> np.ndarray:
@@ -127,27 +160,25 @@ class SceneTasks:
         xs, ys, free = nav.free_lattice(self.scene.plan, self._obstacles(d))
         return xs, ys, nav.largest_component(free)
 
-    def _visible(self, qpos, bodies_points, cells) -> bool:
-        d = self.settler.data
-        d.qpos[:] = qpos
-        mujoco.mj_forward(self.settler.model, d)
-        return all(body_visible(self.settler.model, d, b, pts, cells) for b, pts in bodies_points)
-
-    def _targets(self, qpos, moved, open_changed):
-        lay, m = self.layout, self.settler.model
-        out = []
+    def undo_fails(self, start_q, moved, open_changed, cells) -> str:
+        """"" when every change can be undone from one of `cells` (reachable in both states)
+        under the env's rules, else the first failing rule's `REJECTIONS` name."""
+        lay, f = self.layout, self.feasible
         for i in np.flatnonzero(moved):
             a = lay.obj_qpos[i]
-            c = qpos[a:a + 3]
-            top = c + np.array([0, 0, 0.8 * self.fields["obj_half"][i][2]])
-            out.append((int(lay.obj_bodies[i]), np.stack([c, top])))
-        d = self.settler.data
-        d.qpos[:] = qpos
-        mujoco.mj_forward(m, d)
-        for k in np.flatnonzero(open_changed):
-            g = lay.openable_geoms[k]
-            out.append((int(lay.openable_bodies[k]), d.geom_xpos[g][None].copy()))
-        return out
+            if not f.can_pick_up(start_q, cells, int(i), start_q[a:a + 3]):
+                return "pickup"
+            if not f.can_snap(self.goal_qpos, cells, int(i), self.goal_qpos[a:a + 3]):
+                return "snap"
+        if open_changed.any():
+            d = self.settler.data
+            d.qpos[:] = start_q
+            mujoco.mj_kinematics(self.settler.model, d)
+            for k in np.flatnonzero(open_changed):
+                centre = d.geom_xpos[lay.openable_geoms[k]]
+                if not f.can_open_close(start_q, cells, int(k), centre):
+                    return "open_close"
+        return ""
 
     # --- the shuffle ------------------------------------------------------------------------
     def _object_aabbs(self, qpos, skip):
@@ -205,6 +236,7 @@ class SceneTasks:
         n_move, n_open = num_changes(i, len(valid_open) > 0)
         n_move = min(n_move, len(valid_obj))
         goal_reach = self.reachable(self.goal_qpos)
+        rejected = dict.fromkeys(REJECTIONS, 0)
         for attempt in range(max_redraws):
             q = self.goal_qpos.copy()
             moved = np.zeros(lay.cap.objects, bool)
@@ -226,24 +258,26 @@ class SceneTasks:
                 q[lay.openable_qpos[k]] = new * f["open_qmax"][k]
                 open_changed[k] = True
             if not ok:
+                rejected["no_place"] += 1
                 continue
             res = self.settler.settle(q)
             if not res.valid:
+                rejected["settle"] += 1
                 continue
             start_q = res.qpos
             xs, ys, start_reach = self.reachable(start_q)
             both = start_reach & goal_reach[2]
             if both.sum() == 0:
+                rejected["no_shared_cell"] += 1
                 continue
-            cells = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1)
-            if not self._visible(self.goal_qpos, self._targets(self.goal_qpos, moved, open_changed),
-                                 cells[goal_reach[2]]):
-                continue
-            if not self._visible(start_q, self._targets(start_q, moved, open_changed),
-                                 cells[start_reach]):
+            reason = self.undo_fails(start_q, moved, open_changed,
+                                     np.stack(np.meshgrid(xs, ys, indexing="ij"), -1)[both])
+            if reason:
+                rejected[reason] += 1
                 continue
             e = energies(self.family, f, self.goal_qpos, start_q)
             if e.sum() <= 0:
+                rejected["zero_energy"] += 1
                 continue
             idx = np.argwhere(both)
             ci, cj = idx[rng.integers(len(idx))]
@@ -251,6 +285,8 @@ class SceneTasks:
             j0 = int(np.round(ys[0] / nav.LATTICE))
             start = np.array([ci + i0, cj + j0, rng.integers(4)], np.int32)
             eb, nb = budgets(self.family, self.scene.plan.area)
+            toggle = toggle_openness(rng, truth_openness(lay, f, self.goal_qpos),
+                                     truth_openness(lay, f, start_q), f["open_valid"])
             return Task(self.goal_qpos, start_q, start, moved, open_changed, float(e.sum()), eb,
-                        nb, attempt)
+                        nb, attempt, toggle, rejected)
         return None

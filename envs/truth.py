@@ -34,20 +34,20 @@ def openness(layout: Layout, fields: dict, qpos):
     return jnp.where(fields["open_valid"], q / jnp.where(qmax == 0, 1.0, qmax), 0.0)
 
 
-def metric_state(layout: Layout, fields: dict, qpos, held=None) -> dict:
+def metric_state(layout: Layout, fields: dict, qpos, broken=None) -> dict:
     """The metrics' per-object dict for one room at `qpos`.
 
     Args:
       layout: the template layout.
       fields: one scene's fields (`SceneFields.as_dict()` or its device arrays).
       qpos: (nq,) configuration.
-      held: optional (N,) bool, objects currently held by the agent (counted missing).
+      broken: optional (N,) bool, objects broken (RoomR's energy 1).
     """
     n, o = layout.cap.objects, layout.num_openables
     pos, quat = object_poses(layout, qpos)
     rot = quat_to_mat(quat)
     eye = jnp.broadcast_to(jnp.eye(3), (o, 3, 3))
-    missing = jnp.zeros(n, bool) if held is None else held
+    missing = jnp.zeros(n, bool) if broken is None else broken
     return {
         "center": jnp.concatenate([pos, jnp.zeros((o, 3))], 0),
         "rotation": jnp.concatenate([rot, eye], 0),

@@ -7,14 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from env_helpers import CFG, energy as _energy, task as _task, view_of as _view_of
 from envs import actions as A
 from envs import env as E
-from envs import metrics as mt
 from envs import template as tp
 from envs import truth
-from envs.camera import CameraConfig
-
-CFG = E.EnvConfig(family="roomr", camera=CameraConfig(resolution=24))
 
 
 @pytest.fixture(scope="module")
@@ -23,33 +20,6 @@ def fns():
     step = jax.jit(functools.partial(E.step, CFG))
     observe = jax.jit(lambda s: E.observed(CFG, s))
     return reset, step, observe
-
-
-def _task(arrays, row):
-    return jax.tree_util.tree_map(lambda x: x[0], E.tasks_from_dataset(arrays, [row]))
-
-
-def _energy(state):
-    lay = tp.template_model("roomr")[1]
-    g = truth.metric_state(lay, state.task.fields, state.task.goal_qpos)
-    return np.asarray(mt.room_energies(g, E.final_metric_states(CFG, state)))
-
-
-def _view_of(state, observe, target, slots_of_gid, want):
-    """A pose near `target` from which slot `want` is visible (brute force, test only)."""
-    for r in (0.5, 0.75, 1.0, 1.25):
-        for ang in np.linspace(0, 2 * np.pi, 12, endpoint=False):
-            xy = np.round((target[:2] + r * np.array([np.cos(ang), np.sin(ang)])) / 0.25) * 0.25
-            if E._blocked(CFG, state, jnp.asarray(xy, jnp.float32)):
-                continue
-            for h in range(4):
-                for p in (0, -1, -2):
-                    s = observe(state.replace(xy=jnp.asarray(xy, jnp.float32), heading=jnp.int32(h),
-                                              pitch=jnp.int32(p)))
-                    gid = np.asarray(s.sim.geom_id)
-                    if np.any(slots_of_gid[np.maximum(gid, 0)][gid >= 0] == want):
-                        return s
-    raise AssertionError("no view found")
 
 
 def test_reset_two_phases_and_observation(roomr_small, fns):
@@ -131,7 +101,8 @@ def test_pickup_and_snap_drop_fix_a_moved_object(roomr_small, fns):
     for a, b in zip(jax.tree.leaves(nav_step(v, A.ROTATE_LEFT, now[i])),
                     jax.tree.leaves(step(v, A.ROTATE_LEFT, now[i]))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert _energy(p)[i] == 1.0  # held: missing until put down
+    # held: scored at its pose in the hand (test_rules checks that pose)
+    assert 0.0 < _energy(p)[i] and not bool(E.final_metric_states(CFG, p)["missing"][i])
     # a pose from which the goal place is visible: find it with the object shown at its goal
     adr = jnp.asarray(lay.obj_qpos[i]) + jnp.arange(7)
     probe = p.replace(qpos=p.qpos.at[adr].set(p.task.goal_qpos[adr]))
@@ -178,34 +149,6 @@ def test_one_trace_for_a_batch(roomr_small):
     assert step._cache_size() - before == 1
     assert not bool(a.obs.action_success[1]) and bool(b.done[1])
     assert np.all(np.isfinite(np.asarray(b.obs.depth)))
-
-
-def test_put_down_rests_on_the_surface_and_settles(roomr_small, fns):
-    arrays, _ = roomr_small
-    reset, step, observe = fns
-    lay = tp.template_model("roomr")[1]
-    adr = lay.obj_qpos[:, None] + np.arange(3)
-    far = [(r, i) for r in range(10) for i in np.flatnonzero(arrays["moved"][r])
-           if np.linalg.norm(arrays["start_qpos"][r][adr[i]]
-                             - arrays["goal_qpos"][arrays["scene_index"][r]][adr[i]]) > 1.0]
-    row, i = far[0]  # an object moved more than 1 m: putting it down where it is is no snap
-    s = reset(_task(arrays, row), E.UNSHUFFLE)
-    geom_obj = np.full(tp.template_model("roomr")[0].ngeom, -1)
-    for k, parts in enumerate(lay.obj_parts):
-        geom_obj[parts] = k
-    now, _ = truth.object_poses(lay, s.qpos)
-    v = _view_of(s, observe, np.asarray(now[i]), geom_obj, i)
-    p = observe(step(v, A.PICKUP, now[i]))
-    # put it back down where it was (no snap: far from the goal), on the same surface
-    bottom = now[i] - jnp.array([0.0, 0.0, s.task.fields["obj_half"][i, 2]])
-    d = step(p, A.DROP, bottom)
-    assert bool(d.obs.action_success) and bool(d.placed[i])
-    after, _ = truth.object_poses(lay, d.qpos)
-    np.testing.assert_allclose(np.asarray(after[i]), np.asarray(now[i]), atol=5e-3)
-    settled = jax.jit(functools.partial(E.settle_state, CFG, steps=100))(d)
-    final, _ = truth.object_poses(lay, settled.qpos)
-    np.testing.assert_allclose(np.asarray(final[i]), np.asarray(now[i]), atol=5e-3)
-    assert not bool(settled.placed.any())
 
 
 def test_pallas_frame_search_gives_the_same_observations(roomr_small):
