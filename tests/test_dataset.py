@@ -27,6 +27,23 @@ def test_write_load_round_trip_and_tamper_detection(tmp_path, roomr_small):
     a2, m2 = ds.load(str(tmp_path / "d"))
     assert m2["num_episodes"] == 100 and m2["generator_version"] == ds.GENERATOR_VERSION
     np.testing.assert_array_equal(a2["start_qpos"], arrays["start_qpos"])
+    assert m2["rules"] == "roomr-2023" and m2["draws"]["kept"] == 100
+    assert set(m2["draws"]) == {"kept", *m2["rejections"]}
+    assert a2["rejected"].shape == (100, len(m2["rejections"]))
+    assert a2["rejected"].sum() == sum(m2["draws"][k] for k in m2["rejections"])
+    # a dataset made by an older generator, or for other rules, is refused in one sentence
+    man = tmp_path / "d" / "manifest.json"
+    good = man.read_text()
+    for key, value in (("generator_version", "1.2"), ("rules", None)):
+        m = json.loads(good)
+        m.pop(key) if value is None else m.update({key: value})
+        man.write_text(json.dumps(m))
+        with pytest.raises(ds.DatasetError, match="regenerate it") as err:
+            ds.load(str(tmp_path / "d"))
+        assert str(err.value).count(". ") == 0 and "roomr-2023" in str(err.value)
+        r = _cavr("dataset-stats", "--data", str(tmp_path / "d"))
+        assert r.returncode == 2 and "regenerate it" in r.stderr and "Traceback" not in r.stderr
+    man.write_text(good)
     npz = tmp_path / "d" / "episodes.npz"
     data = npz.read_bytes()
     npz.write_bytes(data[: len(data) // 2])

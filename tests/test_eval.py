@@ -32,9 +32,8 @@ def test_main_job_quick_default_solves_some_episodes(tmp_path):
     assert abs(metrics["unshuffle/success"]["mean"] - success.mean()) < 1e-9
     assert success.mean() > 0.2  # the CAVR agent fixes changes end to end
     assert json.loads((out / "config.json").read_text())["agent"] == "cavr"
-    # the same rows as the code before the agent moved into cavr_jax/agent.py (the file is
-    # that code's episodes.csv of this command; on this machine the two are byte for byte
-    # equal, the comparison allows for another CPU's last-bit rounding)
+    # the rows of this command when the RoomR 2023 rules came in (generator 2.0; the file is
+    # that code's episodes.csv; the comparison allows for another CPU's last-bit rounding)
     expected = _csv(os.path.join(os.path.dirname(__file__), "data",
                                  "quick_default_episodes.csv"))
     assert [list(r) for r in rows] == [list(r) for r in expected]  # the columns, in order

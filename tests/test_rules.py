@@ -20,6 +20,9 @@ from envs.objects import FAMILY_NAMES
 LAY = LAYOUT
 
 
+SETTLE = jax.jit(functools.partial(E.settle_state, CFG, steps=300))  # 1.5 s of physics
+
+
 @pytest.fixture(scope="module")
 def fns():
     reset = jax.jit(functools.partial(E.reset, CFG))
@@ -80,8 +83,6 @@ def _far_moved(arrays):
 
 def test_a_drop_away_from_the_goal_falls_from_the_hand_and_rests_under_physics(roomr_small,
                                                                               fns):
-    from envs import physics
-
     arrays, _ = roomr_small
     reset, step, observe = fns
     row, i = _far_moved(arrays)[0]
@@ -98,12 +99,12 @@ def test_a_drop_away_from_the_goal_falls_from_the_hand_and_rests_under_physics(r
     after = _obj_pos(d, i)
     np.testing.assert_allclose(after[:2], hand[:2], atol=1e-5)  # straight down from the hand
     assert after[2] < hand[2] and np.linalg.norm(after - now) > 0.1
-    # it came to rest: MJX physics from there keeps it (and the room) still and valid
-    active = jnp.asarray(arrays["obj_valid"][arrays["scene_index"][row]].astype(bool))
-    q, ok, speed = jax.jit(functools.partial(physics.settle, "roomr", E._static("roomr")["mx"],
-                                             steps=100))(d.task.fields, d.qpos, active)
-    assert bool(ok) and float(speed) < 0.05
-    np.testing.assert_allclose(np.asarray(truth.object_poses(LAY, q)[0][i]), after, atol=0.03)
+    # it came to rest: the settle (MJX physics, every object free) keeps it there; a settle
+    # that does not end at rest and valid would leave the state unchanged, so check the
+    # rest of the room moved a little too (the physics ran)
+    settled = SETTLE(d)
+    np.testing.assert_allclose(_obj_pos(settled, i), after, atol=0.03)
+    assert not np.array_equal(np.asarray(settled.qpos), np.asarray(d.qpos))
 
 
 def test_no_snap_with_the_goal_out_of_frame_or_beyond_reach(roomr_small, fns):
@@ -300,10 +301,9 @@ def test_a_dropped_object_can_knock_another_off_a_surface(roomr_small, fns):
             break
     assert found is not None
     base, held, qb, top = found
-    settle = jax.jit(functools.partial(E.settle_state, CFG, steps=300))
-    alone = settle(base)  # without the drop B stays on the table
+    alone = SETTLE(base)  # without the drop B stays on the table
     assert abs(_obj_pos(alone, b)[2] - qb[2]) < 0.01
     d = step(held, A.DROP, jnp.zeros(3) + 50.0)
     assert _obj_pos(d, a)[2] > qb[2]  # A came to rest on B
-    knocked = settle(d)
+    knocked = SETTLE(d)
     assert _obj_pos(knocked, b)[2] < top - 0.1  # B fell off the table

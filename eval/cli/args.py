@@ -55,3 +55,19 @@ def agent_help(exclude: tuple[str, ...] = ()) -> str:
 def positive_int(name: str):
     """An argparse `type` accepting integers >= 1."""
     return int_at_least(name, 1)
+
+
+def add_feasibility_args(p) -> None:
+    """`cavr check-feasibility`'s options (also `python -m eval.jobs.feasibility_check`'s)."""
+    p.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
+    p.add_argument("--split", default="test", help="train, val or test (default test)")
+    p.add_argument("--episodes", type=positive_int("--episodes"), default=None,
+                   help="episodes to check (default: the whole split)")
+    p.add_argument("--stride", type=positive_int("--stride"), default=1,
+                   help="check rows 0, stride, 2 stride, ... (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+    p.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    p.add_argument("--json", default=None, help="also write the record to this file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--workers", type=positive_int("--workers"), default=1,
+                   help="processes sharing the episodes (default 1)")

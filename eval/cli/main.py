@@ -15,7 +15,8 @@ import importlib
 import os
 import sys
 
-from eval.cli.args import Parser, UsageError, agent_help, int_at_least, positive_int
+from eval.cli.args import (Parser, UsageError, add_feasibility_args, agent_help, int_at_least,
+                           positive_int)
 from eval.cli.bench_args import ENCODER_BATCH, add_bench
 
 TRAIN_EPOCHS = 100  # train.train_encoder.DEFAULT_EPOCHS (tests/test_train.py checks they agree)
@@ -77,6 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--data", default=None, help="read this dataset folder instead of generating")
     _leaf(s, "eval.jobs.commands:dataset_stats")
+
+    c = sub.add_parser("check-feasibility", help="independent check (MuJoCo's mj_ray from "
+                       "every reachable cell within 1.5 m) that every change of a split can "
+                       "be seen from where the agent can stand")
+    add_feasibility_args(c)
+    _leaf(c, "eval.jobs.feasibility_check:command")
 
     e = sub.add_parser("eval", help="evaluate an agent on a split (RoomR metrics)")
     _add_eval_args(e, "runs/eval")

@@ -2,7 +2,7 @@
 
 An independent check of the task generator (`envs.tasks`), for RoomR's 2023 rule that a
 changed object must be interactable from a reachable agent pose. It shares no code with the
-generator's own visibility test (`envs.visibility`) nor with the environment's interaction:
+generator's own check (`envs.feasible`, the env's interaction rules) nor with the env:
 each episode's scene is built with plain MuJoCo from the dataset (`envs.template.template_xml`
 with the episode's fields), and for every changed object -- a moved object at its start pose
 in the start state and at its goal pose in the goal state, a changed openable in the start
@@ -19,9 +19,10 @@ makes sure of both conditions. The reachable cells are the dataset's stored mask
 cell (i, j) at x = 0.25 i, y = 0.25 j), which the generator computes in the goal state; the
 same cells serve the start state.
 
-`python -m eval.jobs.feasibility_check --dataset roomr --split test --episodes 140 --stride 7
-[--data DIR] [--seed 0] [--json out.json]` checks rows 0, 7, ..., 973 (with a stride above 1
-the whole split is requested, so that its cache entry is shared with other commands).
+`cavr check-feasibility --dataset roomr --split test --episodes 1000 --stride 1 [--data DIR]
+[--seed 0] [--json out.json] [--workers N]` (or `python -m eval.jobs.feasibility_check`)
+checks the first 1000 rows; with a stride above 1 it checks rows 0, stride, ... and asks for
+the whole split, so that its cache entry is shared with other commands.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from tqdm import tqdm
 
 from envs import dataset as ds
 from envs import template as tp
-from eval.cli.args import Parser, UsageError, positive_int
+from eval.cli.args import Parser, UsageError, add_feasibility_args
 from eval.jobs.files import write_json_atomic
 
 LATTICE = 0.25  # m, cell (i, j) of the reachable mask is at (0.25 i, 0.25 j)
@@ -156,38 +157,59 @@ def check_episode(family: str, fields: dict, model: mujoco.MjModel | None = None
     return out
 
 
-def check(arrays: dict, family: str, rows, progress: bool = True) -> dict:
-    """The feasibility record of the given dataset rows."""
-    models = {}
-    moved = openables = 0
-    bad = {"moved_start": 0, "moved_goal": 0, "openable_start": 0}
-    infeasible, eps_any, eps_moved = [], 0, 0
-    for r in tqdm(list(rows), desc=f"feasibility {family}", unit="ep", disable=not progress):
+def _check_rows(job) -> list[tuple[int, int, int, list[dict]]]:
+    """(episode id, moved, changed openables, records) of each row of `job` = (family,
+    arrays, rows); one scene model per scene, reused by its episodes."""
+    family, arrays, rows = job
+    models, out = {}, []
+    for r in rows:
         f = ds.episode_fields(arrays, int(r))
         s = int(arrays["scene_index"][r])
         if s not in models:  # the scene's fields are shared by its episodes
             models = {s: scene_model(family, f)}
-        moved += int(np.asarray(f["moved"], bool).sum())
-        openables += int(np.asarray(f["open_changed"], bool).sum())
-        recs = check_episode(family, f, models[s])
-        any_bad = any_moved = False
-        for rec in recs:
-            if rec["feasible"]:
-                continue
-            kind = "moved" if rec["slot"].startswith("obj") else "openable"
-            bad[f"{kind}_{rec['which']}"] += 1
-            any_bad = True
-            any_moved |= kind == "moved"
-            infeasible.append({"episode_id": int(f["episode_id"]), "slot": rec["slot"],
-                               "which": rec["which"], "cells_in_reach": rec["cells"]})
-        eps_any += any_bad
-        eps_moved += any_moved
+        out.append((int(f["episode_id"]), int(np.asarray(f["moved"], bool).sum()),
+                    int(np.asarray(f["open_changed"], bool).sum()),
+                    check_episode(family, f, models[s])))
+    return out
+
+
+def check(arrays: dict, family: str, rows, progress: bool = True, workers: int = 1) -> dict:
+    """The feasibility record of the given dataset rows (`workers` processes, each a run of
+    consecutive rows)."""
+    rows = list(rows)
+    size = max(1, min(25, -(-len(rows) // max(workers, 1))))
+    chunks = [rows[k:k + size] for k in range(0, len(rows), size)]
+    jobs = [(family, arrays, c) for c in chunks]
+    results = (ds.map_cpu_workers(_check_rows, jobs, workers) if workers > 1 and len(jobs) > 1
+               else map(_check_rows, jobs))
+    moved = openables = 0
+    bad = {"moved_start": 0, "moved_goal": 0, "openable_start": 0}
+    infeasible, eps_any, eps_moved = [], 0, 0
+    with tqdm(total=len(rows), desc=f"feasibility {family}", unit="ep",
+              disable=not progress) as bar:
+        for part in results:
+            for episode_id, n_moved, n_open, recs in part:
+                moved += n_moved
+                openables += n_open
+                any_bad = any_moved = False
+                for rec in recs:
+                    if rec["feasible"]:
+                        continue
+                    kind = "moved" if rec["slot"].startswith("obj") else "openable"
+                    bad[f"{kind}_{rec['which']}"] += 1
+                    any_bad = True
+                    any_moved |= kind == "moved"
+                    infeasible.append({"episode_id": episode_id, "slot": rec["slot"],
+                                       "which": rec["which"], "cells_in_reach": rec["cells"]})
+                eps_any += any_bad
+                eps_moved += any_moved
+            bar.update(len(part))
 
     def frac(a, b):
         return a / b if b else None
 
     return {
-        "episodes_checked": len(list(rows)),
+        "episodes_checked": len(rows),
         "changed_objects": {"moved": moved, "openables": openables},
         "infeasible_at_start": {"moved": bad["moved_start"], "openables": bad["openable_start"],
                                 "total": bad["moved_start"] + bad["openable_start"]},
@@ -203,31 +225,24 @@ def check(arrays: dict, family: str, rows, progress: bool = True) -> dict:
 
 def parser() -> Parser:
     p = Parser(prog="python -m eval.jobs.feasibility_check", description=__doc__.split("\n")[0])
-    p.add_argument("--dataset", default="roomr", help="roomr or mrmir (default roomr)")
-    p.add_argument("--split", default="test", help="train, val or test (default test)")
-    p.add_argument("--episodes", type=positive_int("--episodes"), default=140,
-                   help="episodes to check (default 140)")
-    p.add_argument("--stride", type=positive_int("--stride"), default=7,
-                   help="check rows 0, stride, 2 stride, ... (default 7)")
-    p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
-    p.add_argument("--data", default=None, help="read this dataset folder instead of generating")
-    p.add_argument("--json", default=None, help="also write the record to this file")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_feasibility_args(p)
     return p
 
 
 def run(a) -> dict:
     from eval.jobs.datasets import get_dataset
 
-    need = (a.episodes - 1) * a.stride + 1
     total = ds.check_request(a.dataset, a.split, None)
-    if need > total:
+    need = None if a.episodes is None else (a.episodes - 1) * a.stride + 1
+    if need is not None and need > total:
         raise UsageError(f"--episodes {a.episodes} with --stride {a.stride} needs {need} "
                          f"episodes, but {a.dataset}/{a.split} has {total}.")
     arrays, manifest = get_dataset(a.dataset, a.split, a.episodes if a.stride == 1 else None,
                                    a.seed, a.data)
     family = manifest["family"]
     have = len(arrays["episode_id"])
+    if need is None:  # every stride-th row of what there is
+        need = (-(-have // a.stride) - 1) * a.stride + 1
     if need > have:
         raise UsageError(f"--episodes {a.episodes} with --stride {a.stride} needs {need} "
                          f"episodes, but the dataset has {have}.")
@@ -239,7 +254,7 @@ def run(a) -> dict:
                       "visibility_distance_m": VISIBILITY_DISTANCE,
                       "points": "centre, top-face centre, 8 corners (shrunk 20%)",
                       "reachable": "the dataset's stored mask (goal state), for both states"}}
-    rec.update(check(arrays, family, rows, progress=not a.quiet))
+    rec.update(check(arrays, family, rows, progress=not a.quiet, workers=a.workers))
     return rec
 
 
@@ -258,24 +273,28 @@ def summary(rec: dict) -> str:
             f"(with an infeasible moved object: {rec['episodes_with_infeasible_moved']})")
 
 
+def command(a) -> int:
+    """`cavr check-feasibility`: checks, prints the summary, writes --json."""
+    rec = run(a)
+    if a.json:
+        write_json_atomic(a.json, rec)
+    print(summary(rec))
+    for x in rec["infeasible"]:
+        print(f"  episode {x['episode_id']} {x['slot']} ({x['which']}, "
+              f"{x['cells_in_reach']} reachable cells within reach)")
+    return 0
+
+
 def main(argv=None) -> int:
     prog = "python -m eval.jobs.feasibility_check"
     try:
-        a = parser().parse_args(argv)
-        rec = run(a)
-        if a.json:
-            write_json_atomic(a.json, rec)
+        return command(parser().parse_args(argv))
     except (UsageError, ds.DatasetError) as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
     except OSError as err:
         print(f"{prog}: {err.strerror or err}: '{err.filename}'.", file=sys.stderr)
         return 2
-    print(summary(rec))
-    for x in rec["infeasible"]:
-        print(f"  episode {x['episode_id']} {x['slot']} ({x['which']}, "
-              f"{x['cells_in_reach']} reachable cells within reach)")
-    return 0
 
 
 if __name__ == "__main__":
