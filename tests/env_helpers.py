@@ -1,5 +1,7 @@
 """Helpers of the step-function tests (test_env, test_rules): one task, energies, a view."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +14,15 @@ from envs.camera import CameraConfig
 
 CFG = E.EnvConfig(family="roomr", camera=CameraConfig(resolution=24))
 LAYOUT = tp.template_model("roomr")[1]
+
+
+@functools.lru_cache(maxsize=None)
+def functions():
+    """(reset, step, observe) of `CFG`, jitted once per process (test_env and test_rules)."""
+    reset = jax.jit(functools.partial(E.reset, CFG))
+    step = jax.jit(functools.partial(E.step, CFG))
+    observe = jax.jit(lambda s: E.observed(CFG, s))
+    return reset, step, observe
 
 
 def task(arrays, row):

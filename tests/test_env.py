@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from env_helpers import CFG, energy as _energy, task as _task, view_of as _view_of
+from env_helpers import CFG, functions, energy as _energy, task as _task, view_of as _view_of
 from envs import actions as A
 from envs import env as E
 from envs import template as tp
@@ -16,10 +16,7 @@ from envs import truth
 
 @pytest.fixture(scope="module")
 def fns():
-    reset = jax.jit(functools.partial(E.reset, CFG))
-    step = jax.jit(functools.partial(E.step, CFG))
-    observe = jax.jit(lambda s: E.observed(CFG, s))
-    return reset, step, observe
+    return functions()
 
 
 def test_reset_two_phases_and_observation(roomr_small, fns):

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from env_helpers import CFG, LAYOUT, energy, slot_map, task, view_of
+from env_helpers import CFG, functions, LAYOUT, energy, slot_map, task, view_of
 from envs import actions as A
 from envs import env as E
 from envs import interaction as rules
@@ -25,10 +25,7 @@ SETTLE = jax.jit(functools.partial(E.settle_state, CFG, steps=300))  # 1.5 s of 
 
 @pytest.fixture(scope="module")
 def fns():
-    reset = jax.jit(functools.partial(E.reset, CFG))
-    step = jax.jit(functools.partial(E.step, CFG))
-    observe = jax.jit(lambda s: E.observed(CFG, s))
-    return reset, step, observe
+    return functions()
 
 
 def _obj_pos(state, i):
