@@ -223,7 +223,9 @@ def fall_rest(xpos, xmat, table, start, quat, half, chunk=None):
         t, _ = raycast(xpos, xmat, table, o, jnp.array([[0.0, 0.0, -1.0]]), chunk=chunk)
         return jnp.where(jnp.isfinite(t[0]), bottom - t[0], 0.0)
 
-    surface = jnp.clip(jnp.max(jax.vmap(down)(corners)), 0.0, bottom)
+    # five casts written out, not vmapped: a vmap of the caster's loop here, under the
+    # sweep's two vmaps, trips XLA's HLO verifier on the CPU (jax 0.10)
+    surface = jnp.clip(jnp.max(jnp.stack([down(corners[k]) for k in range(5)])), 0.0, bottom)
     rest = jnp.concatenate([jnp.array([start[0], start[1], surface + ext[2] + DROP_GAP]), quat])
     return rest, bottom - surface
 
