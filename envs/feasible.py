@@ -134,23 +134,18 @@ class Feasibility:
         self.family = family
         self.fields = device_fields(fields)
 
-    def can_pick_up(self, qpos, cells, slot: int, centre) -> bool:
+    def _ask(self, fn, qpos, cells, slot: int, centre) -> bool:
         c, ok = candidate_cells(cells, centre)
         if not ok.any():
             return False
-        return bool(_pickup_fn(self.family)(self.fields, jnp.asarray(qpos, jnp.float32), c, ok,
-                                            jnp.int32(slot)))
+        return bool(fn(self.family)(self.fields, jnp.asarray(qpos, jnp.float32), c, ok,
+                                    jnp.int32(slot)))
+
+    def can_pick_up(self, qpos, cells, slot: int, centre) -> bool:
+        return self._ask(_pickup_fn, qpos, cells, slot, centre)
 
     def can_snap(self, goal_qpos, cells, slot: int, centre) -> bool:
-        c, ok = candidate_cells(cells, centre)
-        if not ok.any():
-            return False
-        return bool(_snap_fn(self.family)(self.fields, jnp.asarray(goal_qpos, jnp.float32), c,
-                                          ok, jnp.int32(slot)))
+        return self._ask(_snap_fn, goal_qpos, cells, slot, centre)
 
     def can_open_close(self, qpos, cells, k: int, centre) -> bool:
-        c, ok = candidate_cells(cells, centre)
-        if not ok.any():
-            return False
-        return bool(_open_fn(self.family)(self.fields, jnp.asarray(qpos, jnp.float32), c, ok,
-                                          jnp.int32(k)))
+        return self._ask(_open_fn, qpos, cells, k, centre)

@@ -78,14 +78,21 @@ def _far_moved(arrays):
                               - arrays["goal_qpos"][arrays["scene_index"][r]][adr[i]]) > 1.0]
 
 
+def _far_moved_in_view(arrays, fns):
+    """(unshuffle start state, slot, its centre, a state viewing it) of the first object moved
+    more than 1 m."""
+    reset, _, observe = fns
+    row, i = _far_moved(arrays)[0]
+    s = reset(task(arrays, row), E.UNSHUFFLE)
+    now = _obj_pos(s, i)
+    return s, i, now, view_of(s, observe, now, slot_map("obj"), i)
+
+
 def test_a_drop_away_from_the_goal_falls_from_the_hand_and_rests_under_physics(roomr_small,
                                                                               fns):
     arrays, _ = roomr_small
     reset, step, observe = fns
-    row, i = _far_moved(arrays)[0]
-    s = reset(task(arrays, row), E.UNSHUFFLE)
-    now = _obj_pos(s, i)
-    v = view_of(s, observe, now, slot_map("obj"), i)
+    s, i, now, v = _far_moved_in_view(arrays, fns)
     p = observe(step(v, A.PICKUP, jnp.asarray(now)))
     assert int(p.held) == i
     hand = np.asarray(E.hand_pose(CFG, p))
@@ -107,10 +114,7 @@ def test_a_drop_away_from_the_goal_falls_from_the_hand_and_rests_under_physics(r
 def test_no_snap_with_the_goal_out_of_frame_or_beyond_reach(roomr_small, fns):
     arrays, _ = roomr_small
     reset, step, observe = fns
-    row, i = _far_moved(arrays)[0]
-    s = reset(task(arrays, row), E.UNSHUFFLE)
-    now = _obj_pos(s, i)
-    v = view_of(s, observe, now, slot_map("obj"), i)
+    s, i, now, v = _far_moved_in_view(arrays, fns)
     p = observe(step(v, A.PICKUP, jnp.asarray(now)))
     goal = np.asarray(truth.object_poses(LAY, s.task.goal_qpos)[0][i])
     adr = jnp.asarray(LAY.obj_qpos[i]) + jnp.arange(7)
@@ -155,10 +159,7 @@ def test_no_snap_with_the_goal_out_of_frame_or_beyond_reach(roomr_small, fns):
 def test_an_object_held_at_the_end_is_scored_at_its_hand_pose(roomr_small, fns):
     arrays, _ = roomr_small
     reset, step, observe = fns
-    row, i = _far_moved(arrays)[0]
-    s = reset(task(arrays, row), E.UNSHUFFLE)
-    now = _obj_pos(s, i)
-    v = view_of(s, observe, now, slot_map("obj"), i)
+    s, i, now, v = _far_moved_in_view(arrays, fns)
     p = step(v, A.PICKUP, jnp.asarray(now))
     st = E.final_metric_states(CFG, p)
     centre, rot = np.asarray(st["center"][i]), np.asarray(st["rotation"][i])
