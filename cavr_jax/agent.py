@@ -10,7 +10,8 @@
   maximum-weight matching, and the rearrangement goals: matched pairs first (pick at the
   protruding centroid, place at the moved one), then protruding entities left unmatched (an
   opened drawer or door shows up as protruding only).
-- `rearrange_step`: the executor (`cavr_jax.executor`) works through the goals.
+- `rearrange_step`: the executor (`cavr_jax.executor`) works through the goals; `report`
+  gives its per-goal counts.
 
 An agent is a frozen dataclass of its static configuration with these methods (the
 baselines in `cavr_jax.baselines` have the same shape, `cavr_jax.registry` names them);
@@ -201,7 +202,9 @@ class CAVRAgent:
         holds the planning diagnostics (counts) and the entities and goals (for figures)."""
         moved, prot = self.entities(state, params, inputs.encoder_params)
         pick, place, valid, matches, r2c = self.goals(moved, prot, params, inputs)
-        ex = executor.init_exec_state(pick, place, valid, self.cfg.explore)
+        # the executor's height map and sight cells come from the remembered walkthrough
+        ex = executor.init_exec_state(pick, place, valid, self.cfg.explore,
+                                      (state.frames.depth, state.frames.pose))
         c = state.cloud
         info = {"entities_moved": moved.valid.sum(), "entities_protruding": prot.valid.sum(),
                 "entities_dropped": moved.dropped + prot.dropped, "matches": matches,
@@ -223,9 +226,8 @@ class CAVRAgent:
         return state._replace(nav=nav, exec=ex), action, point, {"goal": ex.goal}
 
     def report(self, state: CAVRState) -> dict:
-        """The executor's counts at the end of the episode."""
-        ex = state.exec
-        return {"picked": ex.picked, "placed": ex.placed, "opened": ex.opened}
+        """The executor's counts at the end of the episode (`cavr_jax.executor.report`)."""
+        return executor.report(state.exec)
 
     def final_maps(self, state: CAVRState) -> dict:
         """The agent's maps (for figures)."""

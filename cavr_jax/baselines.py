@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from cavr_jax import actions as A
+from cavr_jax import executor
 from cavr_jax.agent import AgentConfig, CAVRAgent, PlanInputs
 
 
@@ -82,8 +83,7 @@ class NullAgent:
         return state, action, jnp.zeros(3, jnp.float32), {}
 
     def report(self, state) -> dict:
-        zero = jnp.int32(0)
-        return {"picked": zero, "placed": zero, "opened": zero}
+        return executor.empty_report()
 
 
 __all__ = ["CategoryAgent", "NullAgent", "OracleAgent"]

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cavr_jax import agent as AG
-from cavr_jax import changes, features
+from cavr_jax import changes, executor, features
 from cavr_jax.geometry import Intrinsics
 from cavr_jax.mapping import MapConfig
 from cavr_jax.matching import METHODS
@@ -260,7 +260,7 @@ def _passive_episode(cfg: EpisodeConfig, agent, params: AG.AgentParams, task: E.
     zero, none = jnp.int32(0), jnp.float32(0.0)
     return {**_roomr_metrics(m), "steps_walkthrough": zero, "steps_unshuffle": zero, "steps_rearrange": zero,
             "aligned_frames": zero, "coverage": none, "objects_seen_close": none,
-            "objects_seen": none, **plan, **agent.report(state)}
+            "objects_seen": none, **plan, **executor.empty_report(), **agent.report(state)}
 
 
 def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key,
@@ -309,7 +309,8 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
         ag, a, pt, info = agent.rearrange_step(ag, us.obs, nav_budget)
         rec = None
         if record:
-            rec = {"pose": us.obs.pose, "rgb": us.obs.rgb, "action": a, "held": us.held,
+            rec = {"pose": us.obs.pose, "rgb": us.obs.rgb, "action": a, "point": pt,
+                   "held": us.held,
                    "done": us.done, **info}
         return (E.step(ecfg, us, a, pt, observe_now=False), ag), rec
 
@@ -328,7 +329,8 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
         "objects_seen_close": jnp.sum(valid_obj & (close <= params.epsilon_d))
         / jnp.maximum(valid_obj.sum(), 1),
         "objects_seen": jnp.sum(valid_obj & jnp.isfinite(close)) / jnp.maximum(valid_obj.sum(), 1),
-        **{k: v for k, v in plan.items() if k != "figures"}, **agent.report(ag),
+        **{k: v for k, v in plan.items() if k != "figures"},
+        **executor.empty_report(), **agent.report(ag),
     }
     if not record:
         return out

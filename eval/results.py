@@ -11,6 +11,8 @@ import dataclasses
 
 import numpy as np
 
+from cavr_jax.executor import FAIL_KEYS, FAIL_MEANING
+
 
 @dataclasses.dataclass(frozen=True)
 class ResultKey:
@@ -62,9 +64,13 @@ KEYS: tuple[ResultKey, ...] = (
     ResultKey("entities_dropped", "clusters beyond the entity capacity"),
     ResultKey("matches", "matched (moved, protruding) pairs (oracle: true changes)",
               summary="match"),
-    ResultKey("picked", "goals with a successful pick-up"),
-    ResultKey("placed", "goals with a successful put-down"),
-    ResultKey("opened", "goals with a successful open/close"),
+    ResultKey("goals", "goals given to the executor (oracle: the true changes)"),
+    ResultKey("picked", "successful pick-ups"),
+    ResultKey("placed", "goals placed by a snap"),
+    ResultKey("opened", "goals opened or closed"),
+    ResultKey("released", "drops that emptied the hand without a snap"),
+    *(ResultKey(f"fail_{name}", f"goals not done: {meaning}")
+      for name, meaning in FAIL_MEANING.items()),
     ResultKey("aligned_frames", "unshuffle frames aligned with a walkthrough frame"),
     ResultKey("overflow_moved", "moved points lost to the diff-cloud's capacity"),
     ResultKey("overflow_protruding", "protruding points lost to the diff-cloud's capacity"),
@@ -120,6 +126,30 @@ def summarize(rows: list[dict]) -> dict:
     """metrics.json's summaries of a set of rows: `section/name` -> mean and 95% interval."""
     return {f"{k.summary}/{k.name}": mean_ci([r[k.name] for r in rows], *k.bounds)
             for k in KEYS if k.summary is not None}
+
+
+def execution_table(rows: list[dict]) -> dict:
+    """metrics.json's `execution/...`: the executor's goals summed over the episodes, how many
+    were done (placed by a snap, opened) and the rest by cause, with fractions of the goals."""
+    total = {k: int(sum(r[k] for r in rows)) for k in ("goals", "picked", "placed", "opened",
+                                                       "released") + FAIL_KEYS}
+    goals = max(total["goals"], 1)
+    out = {f"execution/{k}": v for k, v in total.items()}
+    out["execution/done_frac"] = (total["placed"] + total["opened"]) / goals
+    for k in FAIL_KEYS:
+        out[f"execution/{k}_frac"] = total[k] / goals
+    return out
+
+
+def print_execution(metrics: dict) -> None:
+    """The failure table: the executor's goals not done, by cause."""
+    g = metrics["execution/goals"]
+    print(f"  executor: {g} goals, {metrics['execution/placed']} placed by a snap, "
+          f"{metrics['execution/opened']} opened/closed ({metrics['execution/done_frac']:.3f})")
+    for k in FAIL_KEYS:
+        if metrics[f"execution/{k}"]:
+            print(f"    {k[5:]:12s} {metrics[f'execution/{k}']:6d}  "
+                  f"{metrics[f'execution/{k}_frac']:.3f}  {FAIL_MEANING[k[5:]]}")
 
 
 def print_table(title: str, metrics: dict) -> None:

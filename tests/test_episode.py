@@ -19,12 +19,26 @@ def _run(arrays, rows, agent):
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def test_oracle_fixes_easy_episodes(roomr_small):
+def _accounts(out):
+    """Every goal the executor was given has one fate: done (placed by a snap, opened) or a
+    failure cause."""
+    from cavr_jax.executor import FAIL_KEYS
+
+    fails = sum(out[k] for k in FAIL_KEYS)
+    np.testing.assert_array_equal(out["goals"], out["placed"] + out["opened"] + fails)
+    assert np.all(out["picked"] >= out["placed"])
+
+
+def test_oracle_fixes_every_change(roomr_small):
     arrays, _ = roomr_small
-    # episodes 1, 3, 5, 7: one openness change each; 2: one moved object
+    # episodes 1, 3, 5: one openness change each; 2: one moved object
     rows = [1, 2, 3, 5]
     out = _run(arrays, rows, "oracle")
-    assert out["success"].mean() >= 0.75
+    changes = arrays["moved"][rows].sum(1) + arrays["open_changed"][rows].sum(1)
+    np.testing.assert_array_equal(out["goals"], changes)  # the true changes, each a goal
+    np.testing.assert_array_equal(out["placed"] + out["opened"], changes)
+    np.testing.assert_array_equal(out["success"], 1.0)
+    _accounts(out)
     for k in ("success", "fixed_strict", "energy_remaining", "end_energy"):
         assert np.all(np.isfinite(out[k]))
     assert np.all(out["end_energy"] <= out["start_energy"] + 1e-6)

@@ -32,8 +32,16 @@ def test_main_job_quick_default_solves_some_episodes(tmp_path):
     assert abs(metrics["unshuffle/success"]["mean"] - success.mean()) < 1e-9
     assert success.mean() > 0.2  # the CAVR agent fixes changes end to end
     assert json.loads((out / "config.json").read_text())["agent"] == "cavr"
-    # the rows of this command when the RoomR 2023 rules came in (generator 2.0; the file is
-    # that code's episodes.csv; the comparison allows for another CPU's last-bit rounding)
+    # the executor's failure table: every goal is done or has one cause
+    from cavr_jax.executor import FAIL_KEYS
+
+    goals = sum(float(r["goals"]) for r in rows)
+    assert metrics["execution/goals"] == goals > 0
+    assert metrics["execution/placed"] + metrics["execution/opened"] + sum(
+        metrics[f"execution/{k}"] for k in FAIL_KEYS) == goals
+    assert "executor:" in r.stdout
+    # the rows of this command when the executor's per-goal outcomes came in (generator 2.0;
+    # the file is that code's episodes.csv; the comparison allows for another CPU's rounding)
     expected = _csv(os.path.join(os.path.dirname(__file__), "data",
                                  "quick_default_episodes.csv"))
     assert [list(r) for r in rows] == [list(r) for r in expected]  # the columns, in order

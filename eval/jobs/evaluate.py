@@ -77,6 +77,7 @@ def run(args) -> int:
     all_rows = sorted(collect_rows(part_dir), key=lambda r: r["episode_id"])
     write_csv_atomic(os.path.join(args.out, "episodes.csv"), all_rows, R.COLUMNS)
     metrics = R.summarize(all_rows)
+    metrics.update(R.execution_table(all_rows))
     metrics["eval/episodes"] = len(all_rows)
     metrics["eval/episodes_per_s"] = (timing["episodes_run"] / timing["run_s"]
                                       if timing["run_s"] > 0 else None)
@@ -87,4 +88,5 @@ def run(args) -> int:
     write_json_atomic(os.path.join(args.out, "metrics.json"), metrics)
     R.print_table(f"{args.agent} agent on {args.dataset}/{args.split}, {len(all_rows)} episodes "
                 f"-> {args.out}", metrics)
+    R.print_execution(metrics)
     return 0
