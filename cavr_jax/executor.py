@@ -43,7 +43,7 @@ from cavr_jax.geometry import Intrinsics, camera_rotation, depth_to_world, valid
 from cavr_jax.mapping import MapConfig, in_grid, world_to_cell
 from cavr_jax.navigation import ExploreConfig, perceive, pitch_action
 from cavr_jax.navigation import AgentState
-from cavr_jax.planning import UNREACHABLE, bellman_round, lattice_to_world, next_action, \
+from cavr_jax.planning import UNREACHABLE, distance_from_costs, lattice_to_world, next_action, \
     world_to_lattice
 
 GO_PICK, GO_DROP, TRY_OPEN = 0, 1, 2
@@ -343,7 +343,7 @@ def exec_step(ag: AgentState, ex: ExecState, obs, nav_budget, cfg: ExploreConfig
     views = views + view_fail.astype(jnp.int32)
     here0 = jnp.where(view_fail, UNREACHABLE, jnp.where(checked, 0.0, here0))
     costs = costs.at[pos[0], pos[1], heading].set(here0)
-    d = jax.lax.fori_loop(0, cfg.num_iters, lambda _, x: bellman_round(x, free), costs)
+    d = distance_from_costs(free, costs, cfg.num_iters)
     here = d[pos[0], pos[1], heading]
     at_pose = (here0 < UNREACHABLE) & (here >= here0 - 1e-3)
     move = jnp.asarray(A.PLANNER_TO_ACTION, jnp.int32)[next_action(d, free, pos, heading)]
@@ -356,12 +356,13 @@ def exec_step(ag: AgentState, ex: ExecState, obs, nav_budget, cfg: ExploreConfig
     give_up = holding & (phase == GO_DROP) & ~at_pose & (over | stuck)
     action = jnp.where(give_up, A.DROP, action)
     cause = jnp.where(over, BUDGET_HELD, jnp.where(views > 0, NOT_IN_VIEW, NO_APPROACH))
-    action = jnp.where(finished | (goal >= n_goals), A.DONE, action).astype(jnp.int32)
+    done = finished | (goal >= n_goals)
+    action = jnp.where(done, A.DONE, action).astype(jnp.int32)
     navigating = (action == A.MOVE_AHEAD) | (action == A.ROTATE_LEFT) | (action == A.ROTATE_RIGHT)
     new = ExecState(ex.pick, ex.place, ex.valid, outcome, attempts, goal, phase,
                     nav_steps + navigating.astype(jnp.int32), tried, tried_pick, tries, views,
                     stuck & ~give_up, jnp.where(give_up, cause, 0).astype(jnp.int32), action,
-                    finished | (goal >= n_goals),
+                    done,
                     ex.picked + picked, ex.released + released, top, ex.seen)
     return ag._replace(last_action=action), new, action, target.astype(jnp.float32)
 

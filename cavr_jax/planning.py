@@ -177,7 +177,13 @@ def distance_to_goals(free_lattice: Array, goal_mask: Array, num_iters: int) -> 
       (Lx, Ly, 4) float32 cost-to-go; ``UNREACHABLE`` (1e9) where no goal is reached.
     """
     goal = _goal_states(goal_mask)
-    d0 = jnp.where(goal, 0.0, UNREACHABLE).astype(jnp.float32)
+    return distance_from_costs(free_lattice, jnp.where(goal, 0.0, UNREACHABLE), num_iters)
+
+
+def distance_from_costs(free_lattice: Array, goal_cost: Array, num_iters: int) -> Array:
+    """Cost-to-go when goal state s costs ``goal_cost[s]`` to end at (``UNREACHABLE``: not a
+    goal): ``distance_to_goals`` with a price on each goal. (Lx, Ly, 4) -> (Lx, Ly, 4)."""
+    d0 = jnp.asarray(goal_cost, jnp.float32)
     return lax.fori_loop(0, num_iters, lambda _, d: bellman_round(d, free_lattice), d0)
 
 
