@@ -14,6 +14,10 @@ together. One room, vmapped outside; fixed shapes; a state machine written with 
   walkthrough frames and every frame since) shows a clear line of sight from the camera to
   the target is preferred by `NO_SIGHT_COST` steps over one without; the planner goes to the
   cheapest (path length plus that cost).
+- **Paths** run on the agent's lattice (free: no obstacle cell within the footprint's 0.2 m),
+  and through cells clear only to `TIGHT_RADIUS` at `TIGHT_COST` a move: 5 cm map cells put
+  an obstacle up to 3.5 cm nearer than it is, which closes doorways and gaps the agent fits
+  through. A refused move marks the cell blocked, as everywhere.
 - **At the pose** the camera is tilted towards the target (`target_pitch`), then the current
   depth frame is checked (`in_view`): the target projects into the frame and the depth there
   is not much shorter than the target's distance. If not, the pose is marked tried and the
@@ -32,6 +36,7 @@ Each goal's fate is recorded (`OUTCOMES`); `report` counts them (`REPORT_KEYS`),
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -43,8 +48,8 @@ from cavr_jax.geometry import Intrinsics, camera_rotation, depth_to_world, valid
 from cavr_jax.mapping import MapConfig, in_grid, world_to_cell
 from cavr_jax.navigation import ExploreConfig, perceive, pitch_action
 from cavr_jax.navigation import AgentState
-from cavr_jax.planning import UNREACHABLE, distance_from_costs, lattice_to_world, next_action, \
-    world_to_lattice
+from cavr_jax.planning import UNREACHABLE, distance_from_costs, lattice_free_from_obstacles, \
+    lattice_to_world, next_action, world_to_lattice
 
 GO_PICK, GO_DROP, TRY_OPEN = 0, 1, 2
 NEAR = 0.3  # m, the nearest pose (horizontally) from which to act on a target
@@ -67,6 +72,8 @@ OWN_HEIGHT = 0.3  # m, (the object itself is lower): what overhangs a target hid
 SIGHT_MARGIN = 0.05  # m, a cell blocks the line when its top is this much above it
 VIEW_TOLERANCE = (0.35, 0.15, 0.35)  # m, per phase: depth may fall this short of the target
 TOP_UNIT = 0.02  # m, height map quantum (uint8: up to 5.1 m)
+TIGHT_RADIUS = 0.175  # m, a cell this clear of obstacle cells (not the footprint's 0.2) ...
+TIGHT_COST = 3.0  # planner steps, ... may be entered at this cost (the map is 5 cm cells)
 
 # the fate of a goal
 OUTCOMES = ("pending", "placed", "opened", "released", "no_approach", "not_in_view", "missed",
@@ -343,10 +350,18 @@ def exec_step(ag: AgentState, ex: ExecState, obs, nav_budget, cfg: ExploreConfig
     views = views + view_fail.astype(jnp.int32)
     here0 = jnp.where(view_fail, UNREACHABLE, jnp.where(checked, 0.0, here0))
     costs = costs.at[pos[0], pos[1], heading].set(here0)
-    d = distance_from_costs(free, costs, cfg.num_iters)
+    # the planner may squeeze through cells clear only to `TIGHT_RADIUS`, at a price: the
+    # map's 5 cm cells put an obstacle up to 3.5 cm nearer than it is (a failed move marks
+    # the cell blocked, as anywhere)
+    tight = lattice_free_from_obstacles(
+        ag.map.obstacle, dataclasses.replace(cfg.lattice, agent_radius=TIGHT_RADIUS)) & ~ag.blocked
+    passable = free | tight
+    enter = jnp.where(free, 1.0, TIGHT_COST)
+    d = distance_from_costs(passable, costs, cfg.num_iters, enter)
     here = d[pos[0], pos[1], heading]
     at_pose = (here0 < UNREACHABLE) & (here >= here0 - 1e-3)
-    move = jnp.asarray(A.PLANNER_TO_ACTION, jnp.int32)[next_action(d, free, pos, heading)]
+    move = jnp.asarray(A.PLANNER_TO_ACTION, jnp.int32)[next_action(d, passable, pos, heading,
+                                                                    enter)]
     stuck = ~at_pose & ((here >= UNREACHABLE) | (move < 0))
     act = jnp.asarray([A.PICKUP, A.DROP, A.OPEN_CLOSE], jnp.int32)[phase]
     action = jnp.where(at_pose, jnp.where(pitch != want, pitch_action(pitch, want), act),

@@ -126,18 +126,18 @@ def _combine(left, right):
     return jnp.minimum(a_r, c_r + a_l), jnp.minimum(c_r + c_l, UNREACHABLE)
 
 
-def _sweep(dist: Array, free: Array) -> Array:
-    """Exact straight-run relaxation ``D(p,h) = min_k k + D(p + k d_h, h)`` per heading."""
-    one = jnp.float32(1.0)
+def _sweep(dist: Array, free: Array, enter: Array | None = None) -> Array:
+    """Exact straight-run relaxation ``D(p,h) = min_k sum(enter) + D(p + k d_h, h)`` per
+    heading (``enter``: the cost of moving into each cell, 1 by default)."""
     big = jnp.float32(UNREACHABLE)
-    f_next_x = jnp.pad(free[1:, :], ((0, 1), (0, 0)))  # free[a+1, b]
-    f_prev_x = jnp.pad(free[:-1, :], ((1, 0), (0, 0)))  # free[a-1, b]
-    f_next_y = jnp.pad(free[:, 1:], ((0, 0), (0, 1)))
-    f_prev_y = jnp.pad(free[:, :-1], ((0, 0), (1, 0)))
+    cost = jnp.where(free, 1.0 if enter is None else enter, big).astype(jnp.float32)
+    f_next_x = jnp.pad(cost[1:, :], ((0, 1), (0, 0)), constant_values=big)  # cost[a+1, b]
+    f_prev_x = jnp.pad(cost[:-1, :], ((1, 0), (0, 0)), constant_values=big)  # cost[a-1, b]
+    f_next_y = jnp.pad(cost[:, 1:], ((0, 0), (0, 1)), constant_values=big)
+    f_prev_y = jnp.pad(cost[:, :-1], ((0, 0), (1, 0)), constant_values=big)
     specs = ((f_next_x, 0, True), (f_next_y, 1, True), (f_prev_x, 0, False), (f_prev_y, 1, False))
     out = []
-    for h, (f_step, axis, reverse) in enumerate(specs):  # static: 4 headings
-        c = jnp.where(f_step, one, big)
+    for h, (c, axis, reverse) in enumerate(specs):  # static: 4 headings
         a, _ = lax.associative_scan(_combine, (dist[..., h], c), reverse=reverse, axis=axis)
         out.append(a)
     return jnp.stack(out, axis=-1)
@@ -151,9 +151,10 @@ def _rotations(dist: Array) -> Array:
     return jnp.minimum(jnp.minimum(dist, 1.0 + jnp.minimum(left, right)), 2.0 + back)
 
 
-def bellman_round(dist: Array, free_lattice: Array) -> Array:
-    """One relaxation round (rotation closure, then straight sweeps); (Lx, Ly, 4) -> same."""
-    d = _sweep(_rotations(dist), free_lattice)
+def bellman_round(dist: Array, free_lattice: Array, enter: Array | None = None) -> Array:
+    """One relaxation round (rotation closure, then straight sweeps); (Lx, Ly, 4) -> same.
+    ``enter`` (Lx, Ly): the cost of a move into each free cell (default 1)."""
+    d = _sweep(_rotations(dist), free_lattice, enter)
     return jnp.minimum(d, UNREACHABLE)
 
 
@@ -180,11 +181,13 @@ def distance_to_goals(free_lattice: Array, goal_mask: Array, num_iters: int) -> 
     return distance_from_costs(free_lattice, jnp.where(goal, 0.0, UNREACHABLE), num_iters)
 
 
-def distance_from_costs(free_lattice: Array, goal_cost: Array, num_iters: int) -> Array:
+def distance_from_costs(free_lattice: Array, goal_cost: Array, num_iters: int,
+                        enter: Array | None = None) -> Array:
     """Cost-to-go when goal state s costs ``goal_cost[s]`` to end at (``UNREACHABLE``: not a
-    goal): ``distance_to_goals`` with a price on each goal. (Lx, Ly, 4) -> (Lx, Ly, 4)."""
+    goal): ``distance_to_goals`` with a price on each goal, and on moving into each cell
+    (``enter`` (Lx, Ly), default 1). (Lx, Ly, 4) -> (Lx, Ly, 4)."""
     d0 = jnp.asarray(goal_cost, jnp.float32)
-    return lax.fori_loop(0, num_iters, lambda _, d: bellman_round(d, free_lattice), d0)
+    return lax.fori_loop(0, num_iters, lambda _, d: bellman_round(d, free_lattice, enter), d0)
 
 
 def is_converged(dist: Array, free_lattice: Array) -> Array:
@@ -198,11 +201,13 @@ def _ahead(pos: Array, heading: Array, shape: tuple[int, int]) -> tuple[Array, A
     return nxt, inside
 
 
-def next_action(dist: Array, free_lattice: Array, pos: Array, heading: Array) -> Array:
+def next_action(dist: Array, free_lattice: Array, pos: Array, heading: Array,
+                enter: Array | None = None) -> Array:
     """Greedy action descending the cost-to-go.
 
     Candidates are ``1 + D(successor)`` for MOVE_AHEAD (only into a free cell inside the
-    lattice), ROTATE_LEFT, ROTATE_RIGHT; ties go in that order (move first, then left).
+    lattice; ``enter[successor]`` instead of 1 when the costs of moves were given),
+    ROTATE_LEFT, ROTATE_RIGHT; ties go in that order (move first, then left).
 
     Args:
       dist: (Lx, Ly, 4) cost-to-go from ``distance_to_goals``.
@@ -217,7 +222,8 @@ def next_action(dist: Array, free_lattice: Array, pos: Array, heading: Array) ->
     nxt, inside = _ahead(pos, heading, free_lattice.shape)
     safe = jnp.clip(nxt, 0, jnp.asarray(free_lattice.shape) - 1)
     can_move = inside & free_lattice[safe[0], safe[1]]
-    c_move = jnp.where(can_move, 1.0 + dist[safe[0], safe[1], heading], jnp.inf)
+    step = 1.0 if enter is None else enter[safe[0], safe[1]]
+    c_move = jnp.where(can_move, step + dist[safe[0], safe[1], heading], jnp.inf)
     c_left = 1.0 + dist[pos[0], pos[1], (heading + 1) % 4]
     c_right = 1.0 + dist[pos[0], pos[1], (heading + 3) % 4]
     costs = jnp.stack([c_move, c_left, c_right])

@@ -40,6 +40,7 @@ STEP = LATTICE  # m per move: one lattice cell
 AGENT_RADIUS = 0.2
 PITCH_MIN, PITCH_MAX = -2, 1  # in 30 degree steps: -60 .. +30 degrees
 BAND = (0.03, 1.8)  # heights at which geometry blocks the agent's disc
+UPRIGHT_DEG = 1.0  # a box with an axis this near the vertical blocks with its own footprint
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,14 +210,19 @@ def reset(cfg: EnvConfig, task: Task, stage, observe_now: bool = True) -> State:
 def _blocked(cfg: EnvConfig, state: State, xy, kin=None) -> jax.Array:
     """Whether the agent's disc at `xy` overlaps blocking geometry in its height band.
 
-    `kin` is `(geom_xpos, geom_xmat)` of `state.qpos` when the caller has it already.
+    Every blocker is a box. One that stands upright (a local axis within `UPRIGHT_DEG` of the
+    vertical: walls, furniture, openables, objects at rest) blocks with its own footprint,
+    the rectangle of its two horizontal axes, whatever its heading; a tilted one with its
+    axis-aligned bounding box (its footprint's bounding rectangle). `kin` is
+    `(geom_xpos, geom_xmat)` of `state.qpos` when the caller has it already.
     """
     st = _static(cfg.family)
     f = state.task.fields
     xpos, xmat = kinematics(cfg, f, state.qpos) if kin is None else kin
     g = jnp.asarray(st["blockers"])
     size = f["geom_size"][g]
-    half = jnp.einsum("gij,gj->gi", jnp.abs(xmat[g]), size)
+    rot = xmat[g]  # columns: the box's axes in the world
+    half = jnp.einsum("gij,gj->gi", jnp.abs(rot), size)
     lo, hi = xpos[g] - half, xpos[g] + half
     live = f["geom_rgba"][g, 3] > 0
     lay = st["lay"]
@@ -225,7 +231,14 @@ def _blocked(cfg: EnvConfig, state: State, xy, kin=None) -> jax.Array:
     live = live.at[n_static:].set(obj_live)
     band = (hi[:, 2] > BAND[0]) & (lo[:, 2] < BAND[1])
     d = jnp.maximum(jnp.maximum(lo[:, :2] - xy, 0.0), xy - hi[:, :2])
-    return jnp.any(live & band & (jnp.sum(d * d, -1) < AGENT_RADIUS ** 2))
+    aabb2 = jnp.sum(d * d, -1)
+    # upright: the vertical axis projects to (almost) nothing, so the distance to the box's
+    # footprint is the excess of |xy - centre| along each axis over its half size
+    upright = jnp.max(jnp.abs(rot[:, 2, :]), -1) >= np.cos(np.deg2rad(UPRIGHT_DEG))
+    loc = jnp.einsum("gi,gij->gj", xy - xpos[g, :2], rot[:, :2, :])
+    e = jnp.maximum(jnp.abs(loc) - size, 0.0)
+    dist2 = jnp.where(upright, jnp.sum(e * e, -1), aabb2)
+    return jnp.any(live & band & (dist2 < AGENT_RADIUS ** 2))
 
 
 def _visible_slots(geom_id, geom_map, n):

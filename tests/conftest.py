@@ -23,6 +23,22 @@ def roomr_small():
 
 
 @pytest.fixture(scope="session")
+def env4():
+    """Environment of a `cavr` subprocess with 4 virtual CPU devices, sharing the session's
+    compilation cache with every test that uses it (on both xdist workers): the 4-room,
+    1-device tiny program of `tests/test_sharding.py` is compiled once, and
+    `tests/test_bench_episode.py` and `tests/test_sweep.py` load it."""
+    from eval.scale import multihost
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    for k in multihost.ENV_VARS + (multihost.AUTO_VAR,):
+        env.pop(k, None)
+    return env
+
+
+@pytest.fixture(scope="session")
 def rng():
     return np.random.default_rng(1234)
 

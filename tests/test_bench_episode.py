@@ -13,16 +13,6 @@ TINY_SETS = ("--set", "resolution=16", "--set", "walk_steps=30", "--set", "unshu
              "diff_capacity=512")
 
 
-@pytest.fixture(scope="session")
-def env4(tmp_path_factory):
-    # Same virtual devices and compile cache as tests/test_sharding.py: the 4-room, 1-device
-    # program below is the one `cavr eval --devices 1` compiles there.
-    return dict(os.environ, JAX_PLATFORMS="cpu",
-                XLA_FLAGS="--xla_force_host_platform_device_count=4",
-                JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.getbasetemp() / "jax-cache"),
-                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-
-
 def _bench(env, *args):
     return subprocess.run([sys.executable, "-m", "eval.cli.main", "bench", "episode", *args],
                           capture_output=True, text=True, env=env)

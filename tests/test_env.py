@@ -33,6 +33,58 @@ def test_reset_two_phases_and_observation(roomr_small, fns):
     assert np.all(np.isfinite(d)) and np.all(d > 0)
 
 
+def _footprint_samples(xpos, xmat, size, spacing=0.01):
+    """Dense points of an upright box's footprint: a grid over its two horizontal axes."""
+    vert = int(np.argmax(np.abs(xmat[2])))
+    (i, j) = [k for k in range(3) if k != vert]
+    u = np.linspace(-size[i], size[i], max(2, int(np.ceil(2 * size[i] / spacing)) + 1))
+    v = np.linspace(-size[j], size[j], max(2, int(np.ceil(2 * size[j] / spacing)) + 1))
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    return (xpos[:2] + uu.reshape(-1, 1) * xmat[:2, i] + vv.reshape(-1, 1) * xmat[:2, j])
+
+
+def test_the_agent_is_blocked_by_footprints_not_bounding_boxes(roomr_small):
+    # Reference: the distance from the disc's centre to dense samples of each blocker's
+    # footprint (upright boxes: every wall, furniture piece, openable and resting object
+    # here), against `_blocked` on a 5 cm grid; a tilted box would block with its AABB.
+    from scipy.spatial import cKDTree
+
+    arrays, _ = roomr_small
+    st = E._static("roomr")
+    blocked = jax.jit(jax.vmap(lambda s, xy: E._blocked(CFG, s, xy), in_axes=(None, 0)))
+    rotated = 0
+    for row in (0, 1, 51):
+        s = E.reset(CFG, _task(arrays, row), E.UNSHUFFLE, observe_now=False)
+        f = s.task.fields
+        xpos, xmat = (np.asarray(a) for a in E.kinematics(CFG, f, s.qpos))
+        g = st["blockers"]
+        lay = st["lay"]
+        n_static = len(lay.walls) + len(lay.boxes) + lay.num_openables
+        live = np.asarray(f["geom_rgba"])[g, 3] > 0
+        live[n_static:] = np.asarray(f["obj_valid"])
+        size = np.asarray(f["geom_size"])[g]
+        pts = []
+        for k in np.flatnonzero(live):
+            m = xmat[g[k]]
+            assert np.abs(m[2]).max() > 0.9998, "a tilted blocker: extend the reference"
+            half_z = np.abs(m[2]) @ size[k]
+            if xpos[g[k], 2] + half_z > E.BAND[0] and xpos[g[k], 2] - half_z < E.BAND[1]:
+                pts.append(_footprint_samples(xpos[g[k]], m, size[k]))
+                # a horizontal axis off the world's x and y by more than 3 degrees
+                rotated += bool(np.min(np.abs(m[:2, np.abs(m[2]) < 0.5]), 0).max() > 0.05)
+        tree = cKDTree(np.concatenate(pts))
+        lo, hi = xpos[g[live], :2].min(0), xpos[g[live], :2].max(0)
+        grid = np.stack(np.meshgrid(np.arange(lo[0], hi[0], 0.05),
+                                    np.arange(lo[1], hi[1], 0.05), indexing="ij"), -1)
+        xy = grid.reshape(-1, 2)
+        dist, _ = tree.query(xy)
+        got = np.asarray(blocked(s, jnp.asarray(xy, jnp.float32)))
+        clear = np.abs(dist - E.AGENT_RADIUS) > 0.01  # the samples are 1 cm apart
+        np.testing.assert_array_equal(got[clear], dist[clear] < E.AGENT_RADIUS)
+        assert got.any() and (~got).any()
+    assert rotated > 0  # some boxes stand at an angle: their AABB is not their footprint
+
+
 def test_navigation_and_bad_actions(roomr_small, fns):
     arrays, _ = roomr_small
     reset, step, _ = fns

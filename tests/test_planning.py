@@ -119,6 +119,67 @@ def test_greedy_reaches_goal_in_exactly_dist_steps(batch):
             assert steps == target and goal[b, a, bb, h]
 
 
+def ref_dijkstra_weighted(free, goal_cost, enter):
+    """Dijkstra from priced goal states over reversed edges: a move into cell c costs
+    enter[c], a turn 1."""
+    lx, ly = free.shape
+    preds = {}
+    for a in range(lx):
+        for b in range(ly):
+            for h in range(4):
+                for act, s2 in ref_successors(free, a, b, h):
+                    w = float(enter[s2[0], s2[1]]) if act == P.MOVE_AHEAD else 1.0
+                    preds.setdefault(s2, []).append(((a, b, h), w))
+    dist = np.full((lx, ly, 4), np.inf)
+    heap = []
+    for s in np.argwhere(goal_cost < P.UNREACHABLE):
+        s = tuple(int(v) for v in s)
+        dist[s] = float(goal_cost[s])
+        heap.append((dist[s], s))
+    heapq.heapify(heap)
+    while heap:
+        d, s = heapq.heappop(heap)
+        if d > dist[s]:
+            continue
+        for p, w in preds.get(s, []):
+            if d + w < dist[p]:
+                dist[p] = d + w
+                heapq.heappush(heap, (d + w, p))
+    return dist
+
+
+def test_entry_costs_and_goal_prices_match_weighted_dijkstra():
+    # the executor's planner: goal states priced (0, 12, 50) and cells entered at 1 or 3
+    rng = np.random.default_rng(7)
+    run = jax.jit(P.distance_from_costs, static_argnums=2)
+    for density in (0.15, 0.3):
+        free, goal = random_layout(rng, SHAPE, density)
+        price = np.where(goal, rng.choice([0.0, 12.0, 50.0], goal.shape), P.UNREACHABLE)
+        enter = np.where(rng.random(SHAPE) < 0.3, 3.0, 1.0).astype(np.float32)
+        got = np.asarray(run(jnp.asarray(free), jnp.asarray(price, jnp.float32), N_ITERS,
+                             jnp.asarray(enter)))
+        assert_matches(got, ref_dijkstra_weighted(free, price, enter))
+        # the greedy walk spends exactly the cost-to-go (moves at their entry cost), stopping
+        # where the goal state's own price is the cost-to-go (as the executor does)
+        reach = np.argwhere((got > 0) & (got < P.UNREACHABLE))
+        for k in rng.choice(len(reach), size=min(8, len(reach)), replace=False):
+            a, b, h = (int(v) for v in reach[k])
+            spent, want = 0.0, float(got[a, b, h])
+            while price[a, b, h] > got[a, b, h]:
+                act = int(next_action(got, free, jnp.array([a, b]), h, jnp.asarray(enter)))
+                assert act != P.NO_ACTION
+                a, b, h = dict(ref_successors(free, a, b, h))[act]
+                spent += float(enter[a, b]) if act == P.MOVE_AHEAD else 1.0
+                assert spent <= want
+            assert spent + float(price[a, b, h]) == want
+    # without entry costs: the unit-cost planner, bitwise
+    free, goal = random_layout(rng, SHAPE, 0.2)
+    unit = np.asarray(run(jnp.asarray(free), jnp.where(goal, 0.0, P.UNREACHABLE), N_ITERS,
+                          jnp.ones(SHAPE, jnp.float32)))
+    np.testing.assert_array_equal(unit, np.asarray(dist_single(jnp.asarray(free),
+                                                               jnp.asarray(goal), N_ITERS)))
+
+
 def test_position_goal_mask_any_heading():
     rng = np.random.default_rng(2)
     free, _ = random_layout(rng, SHAPE, 0.25)

@@ -1,9 +1,10 @@
 """Rooms sharded over devices (`cavr eval --devices N`) and the multi-host helpers.
 
 The device count of the CPU backend must be fixed before JAX initialises, so the sharded runs
-are subprocesses with XLA_FLAGS=--xla_force_host_platform_device_count=4. They share a JAX
-compilation cache (under pytest's session temp folder, so `tests/test_bench_episode.py` and a
-later check reuse compiled programs); the 1- and 4-device programs differ, so each is compiled.
+are subprocesses with XLA_FLAGS=--xla_force_host_platform_device_count=4 (conftest's `env4`).
+They share the session's JAX compilation cache, so `tests/test_bench_episode.py`,
+`tests/test_sweep.py` and a later check reuse compiled programs; the 1- and 4-device programs
+differ, so each is compiled.
 """
 
 import csv
@@ -22,18 +23,6 @@ from eval.errors import UsageError
 from eval.scale import multihost
 
 TINY = ("--episodes", "4", "--batch", "4", *TINY_STAGES)
-
-
-@pytest.fixture(scope="session")
-def env4(tmp_path_factory):
-    """Environment of a subprocess with 4 virtual CPU devices and a shared compile cache."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.getbasetemp() / "jax-cache"),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    for k in multihost.ENV_VARS + (multihost.AUTO_VAR,):
-        env.pop(k, None)
-    return env
 
 
 def _eval_cmd(*args):

@@ -1,6 +1,8 @@
 """`cavr sweep`, bad input of sweep and ablate, the category baseline (tiny stages)."""
 
 import json
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +11,7 @@ import numpy as np
 from cli_helpers import TINY, cli, one_sentence, read_csv
 
 
-def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path):
+def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, env4):
     sw = tmp_path / "sweep"
     r = cli("sweep", "--param", "epsilon_d", "--values", "1.5,3", "--episodes", "2",
              "--batch", "2", *TINY, "--out", str(sw))
@@ -25,12 +27,17 @@ def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path):
         assert abs(metrics["sweep/by_value"][v]["unshuffle/success"]["mean"] - mean) < 1e-9
         assert abs(float(next(s for s in summary if s["epsilon_d"] == v)["success"]) - mean) < 1e-9
     # The value axis is vmapped inside the one program: value 3 gives what `cavr eval` gives.
-    # (Same seed twice, identical episodes.csv: test_sharding's 1- and 4-device runs.)
-    r = cli("eval", "--set", "epsilon_d=3", "--episodes", "2", "--batch", "2", *TINY,
-            "--out", str(tmp_path / "eval_a"))
+    # (Same seed twice, identical episodes.csv: test_sharding's 1- and 4-device runs.) The
+    # eval is test_sharding's 4-room, 1-device program (epsilon_d is traced), loaded from the
+    # session's compilation cache; its first two rows are the sweep's episodes.
+    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "eval", "--set", "epsilon_d=3",
+                        "--episodes", "4", "--batch", "4", "--devices", "1", *TINY,
+                        "--out", str(tmp_path / "eval_a")], capture_output=True, text=True,
+                       env=env4)
     assert r.returncode == 0, r.stderr
-    ev = read_csv(tmp_path / "eval_a" / "episodes.csv")
+    ev = read_csv(tmp_path / "eval_a" / "episodes.csv")[:2]
     sel = [x for x in rows if float(x["epsilon_d"]) == 3.0]
+    assert len(ev) == len(sel) == 2
     for a, b in zip(ev, sel):
         assert a["episode_id"] == b["episode_id"]
         for k in ("success", "fixed_strict", "steps_walkthrough", "matches"):
