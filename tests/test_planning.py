@@ -28,27 +28,7 @@ def ref_successors(free, a, b, h):
 
 def ref_dijkstra(free, goal):
     """Multi-source Dijkstra from the goal states over reversed edges (all costs 1)."""
-    lx, ly = free.shape
-    preds = {}
-    for a in range(lx):
-        for b in range(ly):
-            for h in range(4):
-                for _, s2 in ref_successors(free, a, b, h):
-                    preds.setdefault(s2, []).append((a, b, h))
-    dist = np.full((lx, ly, 4), np.inf)
-    heap = [(0, tuple(int(v) for v in s)) for s in np.argwhere(goal)]
-    for _, s in heap:
-        dist[s] = 0
-    heapq.heapify(heap)
-    while heap:
-        d, s = heapq.heappop(heap)
-        if d > dist[s]:
-            continue
-        for p in preds.get(s, []):
-            if d + 1 < dist[p]:
-                dist[p] = d + 1
-                heapq.heappush(heap, (d + 1, p))
-    return dist
+    return ref_dijkstra_weighted(free, np.where(goal, 0.0, P.UNREACHABLE), np.ones(free.shape))
 
 
 def random_layout(rng, shape, density):
