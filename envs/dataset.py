@@ -21,6 +21,7 @@ import zipfile
 import numpy as np
 
 from envs import fields as fl
+from envs import levels as lv
 from envs.interaction import RULES
 from envs import template as tp
 from envs.scene import generate_scene
@@ -66,8 +67,10 @@ def check_request(family: str, split: str, episodes: int | None) -> int:
 
 
 def _seed_seq(seed, family, split, *idx):
-    return np.random.SeedSequence([int(seed), FAMILIES.index(family), SPLITS.index(split),
-                                   *map(int, idx)])
+    """The seed of a draw; `family` is a template family (the hard level's streams are
+    their own: index + 10)."""
+    code = FAMILIES.index(lv.task_family(family)) + 10 * lv.LEVELS.index(lv.level_of(family))
+    return np.random.SeedSequence([int(seed), code, SPLITS.index(split), *map(int, idx)])
 
 
 PHYSICS = ("c", "mjx")
@@ -93,7 +96,8 @@ def _mjx_settle(family, f, rects, qposes):
 
 def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int,
                             episode_indices: list[int], physics: str = "c"):
-    """One scene and the requested episodes of it (deterministic).
+    """One scene and the requested episodes of it (deterministic); `family` is a template
+    family (`envs.levels`: 'roomr', 'roomr_hard', ...).
 
     With `physics="mjx"` the goal and every start configuration are settled (and validated)
     by batched `mjx.step`, one program for all of a scene's episodes; invalid ones are
@@ -119,7 +123,7 @@ def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int
             for i in pending:
                 t = st.draw(np.random.default_rng(_seed_seq(seed, family, split, scene_index,
                                                             attempt, 1_000 + i, round_)),
-                            change_slot(family, scene_index, i))
+                            change_slot(lv.task_family(family), scene_index, i))
                 if t is not None:
                     tasks[i] = t
             pending = [i for i in pending if i not in tasks]
@@ -141,7 +145,7 @@ def generate_scene_episodes(family: str, split: str, seed: int, scene_index: int
             if not pending:
                 break
         if len(tasks) == len(episode_indices):
-            sc = {k: f[k] for k in SCENE_KEYS if k in f}
+            sc = {k: f[k] for k in SCENE_KEYS + fl.HARD_SCENE_KEYS if k in f}
             sc["goal_qpos"] = st.goal_qpos
             sc["scene_seed"] = np.array([scene_index, attempt])
             sc["room_rects"] = rects
@@ -248,16 +252,20 @@ def _cpu_device(on: bool):
 
 
 def generate(family: str, split: str, episodes: int | None = None, seed: int = 0,
-             workers: int | None = None, progress=None, physics: str = "c"
-             ) -> tuple[dict, dict]:
-    """Generates the first `episodes` episodes of a split. Returns (arrays, manifest)."""
+             workers: int | None = None, progress=None, physics: str = "c",
+             level: str = "standard") -> tuple[dict, dict]:
+    """Generates the first `episodes` episodes of a split at `level` (`envs.levels`).
+    Returns (arrays, manifest)."""
     n = check_request(family, split, episodes)
+    if level not in lv.LEVELS:
+        raise DatasetError(f"Unknown level '{level}'; known: {', '.join(lv.LEVELS)}.")
+    tfam = lv.template_family(family, level)
     if physics not in PHYSICS:
         raise DatasetError(f"Unknown physics '{physics}'; known: {', '.join(PHYSICS)}.")
     per = EPISODES_PER_SCENE[family]
     jobs = []
     for s in range((n + per - 1) // per):
-        jobs.append((family, split, seed, s, list(range(min(per, n - s * per))), physics))
+        jobs.append((tfam, split, seed, s, list(range(min(per, n - s * per))), physics))
     workers = workers or (min(os.cpu_count() or 1, len(jobs)) if len(jobs) >= 4 else 1)
     if physics == "mjx":
         workers = 1  # one process owns the accelerator; the batch is the parallelism
@@ -274,7 +282,8 @@ def generate(family: str, split: str, episodes: int | None = None, seed: int = 0
             results.append(r)
             if progress:
                 progress(len(r[1]))
-    arrays = {k: np.stack([np.asarray(r[0][k]) for r in results]) for k in SCENE_KEYS}
+    arrays = {k: np.stack([np.asarray(r[0][k]) for r in results])
+              for k in SCENE_KEYS + fl.HARD_SCENE_KEYS if k in results[0][0]}
     eps = [(s, i, t) for s, (_, ts) in enumerate(results) for i, t in enumerate(ts)]
     arrays["episode_id"] = np.array([s * per + i for s, i, _ in eps], np.int64)
     arrays["scene_index"] = np.array([s for s, _, _ in eps], np.int64)
@@ -294,9 +303,9 @@ def generate(family: str, split: str, episodes: int | None = None, seed: int = 0
             arrays[k] = v.astype(np.float32)
     manifest = {
         "generator_version": GENERATOR_VERSION, "rules": RULES, "family": family,
-        "split": split,
+        "split": split, "level": level,
         "seed": int(seed), "num_episodes": int(n), "num_scenes": len(jobs), "physics": physics,
-        "template_sha256": hashlib.sha256(tp.template_xml(family).encode()).hexdigest(),
+        "template_sha256": hashlib.sha256(tp.template_xml(tfam).encode()).hexdigest(),
         "rejections": list(REJECTIONS),
         "draws": {"kept": int(n), **{k: int(arrays["rejected"][:, j].sum())
                                      for j, k in enumerate(REJECTIONS)}},
@@ -364,11 +373,20 @@ def load(path: str) -> tuple[dict, dict]:
         raise DatasetError(f"'{npz_path}' is not a readable npz archive.") from None
     if sorted(arrays) != sorted(keys) or set(SCENE_KEYS + EPISODE_KEYS) - set(arrays):
         raise DatasetError(f"'{npz_path}' does not hold the arrays its manifest lists.")
+    level = manifest.get("level", "standard")  # datasets made before levels: standard
+    if level not in lv.LEVELS:
+        raise DatasetError(f"'{man_path}' names unknown level '{level}'.")
+    manifest["level"] = level
     if manifest.get("template_sha256") != hashlib.sha256(
-            tp.template_xml(family).encode()).hexdigest():
+            tp.template_xml(lv.template_family(family, level)).encode()).hexdigest():
         raise DatasetError(f"'{path}' was made for another version of the {family} template; "
                            "regenerate it.")
     return arrays, manifest
+
+
+def template_family_of(manifest: dict) -> str:
+    """The template family a loaded dataset's rooms fill (`envs.levels`)."""
+    return lv.template_family(manifest["family"], manifest.get("level", "standard"))
 
 
 def episode_fields(arrays: dict, e: int) -> dict:

@@ -48,7 +48,8 @@ class EnvConfig:
     """Static environment configuration.
 
     Attributes:
-      family: template family, 'roomr' or 'mrmir'.
+      family: template family, 'roomr' or 'mrmir', or their hard level's ('roomr_hard',
+        'mrmir_hard'; `envs.levels`).
       camera: the agent's camera.
       renderer: 'fast' (the fused ray caster) or 'ref' (vmapped `mjx.ray`: depth and geom id
         only, RGB black; the reference for benchmarks).

@@ -12,7 +12,9 @@ import dataclasses
 
 import numpy as np
 
+from envs import levels as lv
 from envs import objects as ob
+from envs.furniture import ROOM_KINDS
 from envs import template as tp
 from envs.scene import Scene
 
@@ -39,9 +41,12 @@ class SceneFields:
     open_qmax: np.ndarray  # (O,) joint value at openness 1
     open_piece: np.ndarray  # (O,) furniture piece index, -1 unused
     area: float
+    hard: dict = dataclasses.field(default_factory=dict)  # `hard_fields`; empty if standard
 
     def as_dict(self) -> dict:
-        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        out = {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
+               if f.name != "hard"}
+        return {**out, **{k: np.asarray(v) for k, v in self.hard.items()}}
 
 
 def _tex(rng, kind=None):
@@ -119,11 +124,92 @@ def scene_fields(scene: Scene, rng: np.random.Generator) -> SceneFields:
         obj_valid[i] = True
         obj_half[i] = inst.half_extents
         obj_family[i] = inst.family
+    hard = {}
+    if lay.cap.clutter:
+        _household_surfaces(scene, lay, rng, rgba, tex, open_piece)
+        for c, inst in enumerate(scene.clutter):
+            turn = tp.yaw_quat(scene.clutter_yaw[c])
+            rot = ob.quat_to_mat(turn)
+            for k in np.flatnonzero(inst.active):
+                g = lay.clutter_parts[c, k]
+                size[g], rgba[g], tex[g] = inst.size[k], inst.rgba[k], inst.texture[k]
+                pos[g] = scene.clutter_pos[c] + rot @ inst.pos[k]
+                quat[g] = tp.quat_mul(turn, inst.quat[k])
+        hard = hard_fields(scene, lay, open_order)
     rbound = tp.geom_rbound(m.geom_type, size)
     body_mass, body_inertia = _inertia(m, lay, size)
     return SceneFields(size, pos, quat, rgba, rbound, tex, body_pos, body_quat, body_mass,
                        body_inertia, qpos, obj_valid,
-                       obj_half, obj_family, open_valid, open_qmax, open_piece, scene.plan.area)
+                       obj_half, obj_family, open_valid, open_qmax, open_piece, scene.plan.area,
+                       hard)
+
+
+FLOOR_MATERIALS = ("oak", "walnut", "pine", "grey", "beige", "taupe", "light_grey")
+WALL_MATERIALS = ("white", "cream", "light_grey", "beige")
+FURNITURE_MATERIALS = ("oak", "walnut", "pine", "white", "cream", "grey", "charcoal", "black")
+
+
+def _household_surfaces(scene, lay, rng, rgba, tex, open_piece) -> None:
+    """The hard level's floor, walls and furniture in the household palette (in place):
+    one material for the floor, one for the walls, one per furniture piece (its boxes and
+    its doors and drawers)."""
+    names = [m[0] for m in lv.PALETTE]
+
+    def look(choices):
+        return lv.material_look(rng, names.index(choices[int(rng.integers(len(choices)))]))
+
+    c, t = look(FLOOR_MATERIALS)
+    rgba[lay.floor, :3], tex[lay.floor] = c, t
+    c, t = look(WALL_MATERIALS)
+    rgba[lay.walls[:len(scene.plan.walls)], :3], tex[lay.walls[:len(scene.plan.walls)]] = c, t
+    piece_looks = [look(FURNITURE_MATERIALS) for _ in scene.pieces]
+    k = 0
+    for p_i, piece in enumerate(scene.pieces):
+        for _ in piece.boxes:
+            rgba[lay.boxes[k], :3], tex[lay.boxes[k]] = piece_looks[p_i]
+            k += 1
+    for slot in np.flatnonzero(open_piece >= 0):
+        c, t = piece_looks[open_piece[slot]]
+        g = lay.openable_geoms[slot]
+        rgba[g, :3], tex[g] = np.clip(c * 0.9, 0, 1), t
+
+
+MAX_ROOMS = 8
+INSIDE_SLOTS = {"roomr_hard": 16, "mrmir_hard": 40}
+HARD_SCENE_KEYS = ("obj_material", "clutter_valid", "clutter_family", "clutter_material",
+                   "clutter_pos", "room_kind", "inside_box", "inside_open")
+
+
+def hard_fields(scene: Scene, lay, open_order) -> dict:
+    """The hard level's ground truth for the statistics (`envs.stats`): palette indices of
+    pickupables and clutter, clutter families and positions, room kinds, and the cupboard
+    shelves (`inside_box`: (K, 6) lo, hi of the space above a shelf; `inside_open`: the
+    openable slot of the door in front of it, -1 unused)."""
+    cap, fam = lay.cap, scene.family
+    n_c = len(scene.clutter)
+    out = {"obj_material": np.full(cap.objects, -1), "clutter_valid": np.zeros(cap.clutter, bool),
+           "clutter_family": np.full(cap.clutter, -1),
+           "clutter_material": np.full(cap.clutter, -1),
+           "clutter_pos": np.zeros((cap.clutter, 3)),
+           "room_kind": np.full(MAX_ROOMS, -1),
+           "inside_box": np.zeros((INSIDE_SLOTS[fam], 6)),
+           "inside_open": np.full(INSIDE_SLOTS[fam], -1)}
+    out["obj_material"][:len(scene.objects)] = scene.obj_material
+    out["clutter_valid"][:n_c] = True
+    out["clutter_family"][:n_c] = [c.family for c in scene.clutter]
+    out["clutter_material"][:n_c] = scene.clutter_material
+    out["clutter_pos"][:n_c] = scene.clutter_pos
+    out["room_kind"][:len(scene.room_kinds)] = [ROOM_KINDS.index(k) for k in scene.room_kinds]
+    slot_of = dict(open_order)  # scene openable index -> template slot
+    offsets = np.cumsum([0] + [len(p.openables) for p in scene.pieces])
+    k = 0
+    for s in scene.surfaces:
+        if s.inside < 0 or k >= INSIDE_SLOTS[fam]:
+            continue
+        out["inside_box"][k] = [*s.rect[:2], s.z, *s.rect[2:], s.z + s.clearance]
+        out["inside_open"][k] = slot_of[int(offsets[s.piece] + s.inside)]
+        k += 1
+    return out
 
 
 def _inertia(m, lay, size):

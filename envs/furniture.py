@@ -23,6 +23,7 @@ class Surface:
     clearance: float
     room: int
     piece: int  # -1 for the floor
+    inside: int = -1  # the piece's openable that closes this surface in (cupboards), or -1
 
 
 @dataclasses.dataclass
@@ -192,5 +193,87 @@ def table(rng, centre, room, low=False):
                  _wood(rng))
 
 
+def _door(fr, x_hinge, side, width, z0, height, y_front, colour):
+    """A hinged door panel on a front at `y_front`, hinged at `x_hinge`, extending `width`
+    along -side x and opening outwards by 90 degrees."""
+    hinge = fr.point((x_hinge, y_front + 0.012, z0))
+    return Openable(HINGE, hinge, fr.yaw, np.array([-side * width / 2, 0.0, height / 2]),
+                    np.array([width / 2, 0.01, height / 2]), -side * 0.5 * np.pi,
+                    np.append(colour, 1.0), -1)
+
+
+def cupboard(rng, fr, room):
+    """A hollow cupboard (hard level): sides, back, top, bottom and up to three inner shelves
+    behind one or two hinged doors; its inner shelves are surfaces `inside` a door."""
+    w, d = rng.uniform(0.6, 1.1), rng.uniform(0.42, 0.55)
+    tall = rng.uniform() < 0.4
+    h = rng.uniform(1.5, 1.9) if tall else rng.uniform(0.75, 0.95)
+    t, base = 0.02, 0.07
+    colour = _wood(rng)
+    boxes = [fr.box((0, t / 2, h / 2), (w / 2, t / 2, h / 2)),
+             fr.box((-w / 2 + t / 2, d / 2, h / 2), (t / 2, d / 2, h / 2)),
+             fr.box((w / 2 - t / 2, d / 2, h / 2), (t / 2, d / 2, h / 2)),
+             fr.box((0, d / 2, base / 2), (w / 2 - t, d / 2, base / 2)),
+             fr.box((0, d / 2, h - t / 2), (w / 2 - t, d / 2, t / 2))]
+    levels = int(rng.integers(2, 4)) if tall else 1
+    gap = (h - base - t) / levels
+    two = w > 0.85
+    door_colour = np.clip(colour * 0.9, 0, 1)
+    if two:
+        doors = [_door(fr, -w / 2, -1.0, w / 2 - 0.01, 0.01, h - 0.02, d, door_colour),
+                 _door(fr, w / 2, 1.0, w / 2 - 0.01, 0.01, h - 0.02, d, door_colour)]
+    else:
+        side = 1.0 if rng.uniform() < 0.5 else -1.0
+        doors = [_door(fr, side * w / 2, side, w - 0.02, 0.01, h - 0.02, d, door_colour)]
+    surf = []
+    for k in range(levels):
+        z = base + k * gap
+        if k > 0:
+            boxes.append(fr.box((0, d / 2, z - t / 2), (w / 2 - t, d / 2 - t, t / 2)))
+        s = _surface(fr, -w / 2 + t, t, w / 2 - t, d - 0.03, z, gap - t - 0.02, room, 0.03)
+        s.inside = k % len(doors)
+        surf.append(s)
+    if not tall:
+        surf.append(_surface(fr, -w / 2, 0, w / 2, d, h, 0.6, room))
+    swing = w / 2 if two else w
+    return Piece(boxes, surf, doors, fr.rect(-w / 2, 0, w / 2, d + swing), colour)
+
+
+def kitchen_counter(rng, fr, room):
+    """A kitchen counter (hard level): bays of a drawer above a hinged door along its front."""
+    w, d, h = rng.uniform(1.2, 2.6), rng.uniform(0.55, 0.65), rng.uniform(0.86, 0.94)
+    bays = int(np.clip(round(w / 0.6), 2, 4))
+    bw = w / bays
+    colour = _wood(rng)
+    front = np.clip(colour * 1.15, 0, 1)
+    boxes = [fr.box((0, d / 2, h / 2), (w / 2, d / 2, h / 2))]
+    parts, dh, dd = [], 0.14, 0.8 * d
+    for b in range(bays):
+        x0 = -w / 2 + b * bw
+        body = fr.point((x0 + bw / 2, d + 0.015 - dd / 2, h - 0.04 - dh / 2))
+        parts.append(Openable(SLIDE, body, fr.yaw, np.zeros(3),
+                              np.array([bw / 2 - 0.02, dd / 2, dh / 2 - 0.01]), 0.75 * dd,
+                              np.append(front, 1.0), -1))
+        side = 1.0 if b % 2 == 0 else -1.0
+        x_h = x0 + bw if side > 0 else x0
+        parts.append(_door(fr, x_h, side, bw - 0.02, 0.06, h - 0.08 - dh - 0.06, d, front))
+    surf = [_surface(fr, -w / 2, 0, w / 2, d, h, 0.6, room)]
+    return Piece(boxes, surf, parts, fr.rect(-w / 2, 0, w / 2, d + max(bw, 0.75 * dd)), colour)
+
+
 WALL_PIECES = (counter, shelf, bed, sofa, dresser, cabinet, desk)
 WALL_PIECE_WEIGHTS = np.array([1.0, 1.2, 0.5, 0.5, 1.2, 1.2, 0.8])
+HARD_PIECES = WALL_PIECES + (cupboard, kitchen_counter)
+# Hard-level rooms come in RoomR's four kinds, each with pieces it tries first and its own mix
+# of wall pieces after them (weights over HARD_PIECES): a kitchen has about ten openables.
+ROOM_KINDS = ("kitchen", "living_room", "bedroom", "bathroom")
+ROOM_KIND_PIECES = {
+    "kitchen": np.array([0.5, 0.5, 0.0, 0.0, 0.3, 0.8, 0.0, 2.0, 3.0]),
+    "living_room": np.array([0.3, 1.2, 0.0, 1.0, 0.8, 0.8, 0.5, 1.0, 0.0]),
+    "bedroom": np.array([0.0, 0.6, 1.0, 0.0, 1.5, 0.6, 0.6, 1.2, 0.0]),
+    "bathroom": np.array([0.6, 0.5, 0.0, 0.0, 0.5, 1.2, 0.0, 1.5, 1.0]),
+}
+ROOM_KIND_REQUIRED = {
+    "kitchen": (kitchen_counter, cupboard), "living_room": (cupboard, dresser),
+    "bedroom": (dresser, cupboard), "bathroom": (kitchen_counter, cupboard),
+}

@@ -309,10 +309,20 @@ FAMILY_NAMES = tuple(name for name, _ in FAMILIES)
 NUM_FAMILIES = len(FAMILIES)
 
 
-def sample_instance(rng: np.random.Generator, family: int) -> ObjectInstance:
-    """Draws one instance of `family` with its own size, colour and texture."""
+def sample_instance(rng: np.random.Generator, family: int, look=None) -> ObjectInstance:
+    """Draws one instance of `family` with its own size, colour and texture.
+
+    `look` = (rgb, texture) gives the instance that material instead of a random hue (the hard
+    level's palette, `envs.levels`; parts with a colour of their own, such as a lamp's bulb,
+    keep it). Instances drawn with one look differ only in size and detail: look-alikes.
+    """
     if not 0 <= family < NUM_FAMILIES:
         raise ValueError(f"family {family} is out of range 0..{NUM_FAMILIES - 1}")
     b = _Builder(rng, family)
+    base = b.rgba[0, :3].copy()
     FAMILIES[family][1](b)
+    if look is not None:  # parts left at the random base hue take the material's colour
+        plain = np.all(b.rgba[:, :3] == base, axis=1)
+        b.rgba[plain, :3] = look[0]
+        b.texture[:] = look[1]
     return b.finish()

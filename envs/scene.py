@@ -12,8 +12,11 @@ import numpy as np
 
 from envs import floorplan as fp
 from envs import furniture as fu
+from envs import hard as hd
+from envs import levels as lv
 from envs import navigation as nav
 from envs import objects as ob
+from envs.placement import aabb, place_on_surfaces
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,14 +30,22 @@ class Capacity:
     objects: int
     min_objects: int
     max_objects: int
+    clutter: int = 0  # non-moving clutter items (static, the object slot layout)
 
 
-CAPACITY = {
+CAPACITY = {  # keyed by template family (`envs.levels`)
     "roomr": Capacity(walls=8, boxes=40, slides=6, hinges=3, objects=24, min_objects=7,
                       max_objects=24),
     "mrmir": Capacity(walls=24, boxes=120, slides=12, hinges=8, objects=40, min_objects=7,
                       max_objects=40),
+    "roomr_hard": Capacity(walls=8, boxes=64, slides=12, hinges=10, objects=24, min_objects=7,
+                           max_objects=24, clutter=32),
+    "mrmir_hard": Capacity(walls=24, boxes=160, slides=20, hinges=16, objects=40,
+                           min_objects=7, max_objects=40, clutter=64),
 }
+
+
+FLOOR_BLOCK_TOP = {"standard": 1.0, "hard": 0.06}  # see generate_scene
 
 
 @dataclasses.dataclass
@@ -51,24 +62,17 @@ class Scene:
     obj_yaw: np.ndarray  # (N,)
     obj_surface: np.ndarray  # (N,) surface index
     openness: np.ndarray  # (O,) goal openness of each openable
-
-
-def _aabb(centre, half):
-    return np.concatenate([centre - half, centre + half])
-
-
-def _overlap(a, b, tol=1e-3):
-    return bool(np.all(a[:3] < b[3:] - tol) and np.all(b[:3] < a[3:] - tol))
+    # hard level (`envs.levels`); empty at the standard level
+    obj_material: np.ndarray = None  # (N,) palette index
+    clutter: list = dataclasses.field(default_factory=list)  # ObjectInstance, static
+    clutter_pos: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    clutter_yaw: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    clutter_material: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, int))
+    room_kinds: tuple = ()  # per room, one of furniture.ROOM_KINDS
 
 
 def _rect_overlap(a, b):
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
-
-
-def yaw_half_extents(half: np.ndarray, yaw: float) -> np.ndarray:
-    """World AABB half-extents of an upright box with local half-extents `half` at `yaw`."""
-    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
-    return np.array([c * half[0] + s * half[1], s * half[0] + c * half[1], half[2]])
 
 
 def _wall_slots(plan, room):
@@ -81,7 +85,11 @@ def _wall_slots(plan, room):
     return out
 
 
-def _place_furniture(rng, plan, cap):
+def _place_furniture(rng, plan, cap, room_kinds=None):
+    """Furniture pieces room by room. With `room_kinds` (the hard level) each room first tries
+    its kind's required pieces (`furniture.ROOM_KIND_REQUIRED`, four tries each), then draws
+    wall pieces from `furniture.HARD_PIECES` with its kind's weights, one more piece in all
+    than a standard room."""
     pieces, footprints = [], []
     n_boxes = n_slide = n_hinge = 0
     for room in range(plan.num_rooms):
@@ -89,11 +97,21 @@ def _place_furniture(rng, plan, cap):
         room_area = float(np.sum((room_rects[:, 2] - room_rects[:, 0])
                                  * (room_rects[:, 3] - room_rects[:, 1])))
         wanted = int(np.clip(rng.poisson(1.5 + room_area / 7.0), 1, 7))
+        kinds, weights = fu.WALL_PIECES, fu.WALL_PIECE_WEIGHTS
+        required, tries = [], 0
+        if room_kinds is not None:
+            kinds, weights = fu.HARD_PIECES, fu.ROOM_KIND_PIECES[room_kinds[room]]
+            required = [fu.HARD_PIECES.index(f) for f in fu.ROOM_KIND_REQUIRED[room_kinds[room]]]
+            wanted = max(wanted + 1, len(required))
         slots = _wall_slots(plan, room)
-        for _ in range(wanted * 6):
+        for _ in range(wanted * 6 + 4 * len(required)):
             if wanted <= 0:
                 break
-            free_standing = rng.uniform() < 0.2
+            if required and tries == 4:  # this required piece does not fit: go on
+                required, tries = required[1:], 0
+            first = required[0] if required else None
+            tries += first is not None
+            free_standing = rng.uniform() < 0.2 and first is None
             if free_standing:
                 r = room_rects[rng.integers(len(room_rects))]
                 centre = rng.uniform(r[:2] + 1.0, np.maximum(r[2:] - 1.0, r[:2] + 1.0))
@@ -108,9 +126,9 @@ def _place_furniture(rng, plan, cap):
                 start = np.array(seg[:2]) if along @ (np.array(seg[2:]) - seg[:2]) > 0 else \
                     np.array(seg[2:])
                 wall_pt = start + along * t
-                kind = rng.choice(len(fu.WALL_PIECES), p=fu.WALL_PIECE_WEIGHTS
-                                  / fu.WALL_PIECE_WEIGHTS.sum())
-                piece = fu.WALL_PIECES[kind](rng, fu.WallFrame(wall_pt, normal), room)
+                kind = rng.choice(len(kinds), p=weights / weights.sum())
+                kind = kind if first is None else first
+                piece = kinds[kind](rng, fu.WallFrame(wall_pt, normal), room)
                 margin = 0.45
             if not _piece_fits(plan, room, piece, footprints, margin):
                 continue
@@ -125,6 +143,8 @@ def _place_furniture(rng, plan, cap):
             pieces.append(piece)
             footprints.append(piece.footprint)
             wanted -= 1
+            if first is not None:
+                required, tries = required[1:], 0
     return pieces
 
 
@@ -142,56 +162,38 @@ def _piece_fits(plan, room, piece, footprints, margin):
     return not any(_rect_overlap(fpr, d) for d in plan.doors)
 
 
-def _place_objects(rng, family, surfaces, boxes, cap, plan):
+def _place_objects(rng, family, surfaces, boxes, cap, plan, hard=False):
+    """Pickupables on surfaces; `family` is the task family. Returns (instances, positions,
+    yaws, surface indices, palette indices, looks, the placement boxes so far); the hard
+    level draws look-alike sets in the palette (`envs.hard`), the standard one random hues
+    (palette index -1)."""
     n = int(np.clip(round(7 + rng.gamma(2.0, 2.7)), cap.min_objects, cap.max_objects))
     if family == "mrmir":
         n = int(np.clip(round(n * (0.6 + 0.25 * plan.num_rooms)), cap.min_objects,
                         cap.max_objects))
-    families = _draw_families(rng, n, family)
-    placed, pos, yaw, surf_idx = [], [], [], []
-    aabbs = [_aabb(c, h) for c, h in boxes]
-    weights = np.array([max((s.rect[2] - s.rect[0]) * (s.rect[3] - s.rect[1]), 0) *
-                        (0.08 if s.piece == -2 else 1.0) for s in surfaces])
-    weights = weights / weights.sum()
-    for fam in families:
-        inst = ob.sample_instance(rng, int(fam))
-        for _ in range(30):
-            k = int(rng.choice(len(surfaces), p=weights))
-            p, y = try_place(rng, inst, surfaces[k], aabbs)
-            if p is not None:
-                aabbs.append(_aabb(p, yaw_half_extents(inst.half_extents, y)))
-                placed.append(inst)
-                pos.append(p)
-                yaw.append(y)
-                surf_idx.append(k)
-                break
-    return placed, np.array(pos).reshape(-1, 3), np.array(yaw), np.array(surf_idx, int)
-
-
-def try_place(rng, inst, surface, aabbs, tries=8, near=None, radius=0.6):
-    """A free resting pose for `inst` on `surface` against `aabbs`, or (None, None).
-
-    With `near` (x, y), the pose is drawn within `radius` of it.
-    """
-    if 2 * inst.half_extents[2] > surface.clearance:
-        return None, None
-    for _ in range(tries):
-        y = float(rng.uniform(0, 2 * np.pi))
-        he = yaw_half_extents(inst.half_extents, y)
-        r = surface.rect
-        lo, hi = r[:2] + he[:2], r[2:] - he[:2]
-        if np.any(lo > hi):
-            continue
-        if near is not None:
-            lo, hi = np.maximum(lo, near - radius), np.minimum(hi, near + radius)
-            if np.any(lo > hi):
-                continue
-        xy = rng.uniform(lo, hi)
-        p = np.array([xy[0], xy[1], surface.z + inst.half_extents[2] + 0.002])
-        box = _aabb(p, he)
-        if not any(_overlap(box, a) for a in aabbs):
-            return p, y
-    return None, None
+    if hard:
+        drawn, mats, looks = hd.draw_objects(rng, n, family)
+        weights = hd.surface_weights(surfaces)
+    else:
+        drawn = _draw_families(rng, n, family)
+        mats, looks = np.full(n, -1), [None] * n
+        weights = np.array([max((s.rect[2] - s.rect[0]) * (s.rect[3] - s.rect[1]), 0) *
+                            (0.08 if s.piece == -2 else 1.0) for s in surfaces])
+        weights = weights / weights.sum()
+    placed, pos, yaw, surf_idx, kept = [], [], [], [], []
+    aabbs = [aabb(c, h) for c, h in boxes]
+    every = np.arange(len(surfaces))
+    for j, fam in enumerate(drawn):
+        inst = fam if hard else ob.sample_instance(rng, int(fam))
+        got = place_on_surfaces(rng, inst, surfaces, every, weights, aabbs, 30)
+        if got is not None:
+            placed.append(inst)
+            surf_idx.append(got[0])
+            pos.append(got[1])
+            yaw.append(got[2])
+            kept.append(j)
+    return (placed, np.array(pos).reshape(-1, 3), np.array(yaw), np.array(surf_idx, int),
+            np.asarray(mats)[kept], [looks[j] for j in kept], aabbs)
 
 
 def _draw_families(rng, n, family):
@@ -213,13 +215,16 @@ def _draw_families(rng, n, family):
 
 
 def generate_scene(rng: np.random.Generator, family: str) -> Scene:
-    """Draws one scene of `family` ('roomr' or 'mrmir')."""
+    """Draws one scene of template family `family` ('roomr', 'mrmir', or their hard level
+    'roomr_hard', 'mrmir_hard'; see `envs.levels`)."""
     cap = CAPACITY[family]
+    task, hard = lv.task_family(family), lv.level_of(family) == "hard"
     for _ in range(50):
-        plan = fp.roomr_floorplan(rng) if family == "roomr" else fp.mrmir_floorplan(rng)
+        plan = fp.roomr_floorplan(rng) if task == "roomr" else fp.mrmir_floorplan(rng)
         if len(plan.walls) > cap.walls:
             continue
-        pieces = _place_furniture(rng, plan, cap)
+        kinds = hd.room_kinds(rng, plan.num_rooms) if hard else None
+        pieces = _place_furniture(rng, plan, cap, kinds)
         surfaces = [s for p_i, p in enumerate(pieces) for s in p.surfaces]
         for p_i, p in enumerate(pieces):
             for s in p.surfaces:
@@ -228,15 +233,21 @@ def generate_scene(rng: np.random.Generator, family: str) -> Scene:
             surfaces.append(fu.Surface(r + np.array([0.3, 0.3, -0.3, -0.3]), 0.0, 2.0,
                                        int(room), -2))
         boxes = np.array([b for p in pieces for b in p.boxes]).reshape(-1, 2, 3)
-        floor_blocks = [_aabb(np.array([*((f[:2] + f[2:]) / 2), 0.5]),
-                              np.array([*((f[2:] - f[:2]) / 2), 0.5])) for p in pieces
+        # Floor objects keep out of furniture footprints (and the space open parts sweep).
+        # The standard level's blocks reach 1 m up, which also keeps objects off every
+        # surface below 1 m (generator 2.0, kept so its tasks stay as measured); the hard
+        # level's blocks reach 6 cm, under the lowest shelf.
+        top = FLOOR_BLOCK_TOP["hard" if hard else "standard"]
+        floor_blocks = [aabb(np.array([*((f[:2] + f[2:]) / 2), top / 2]),
+                             np.array([*((f[2:] - f[:2]) / 2), top / 2])) for p in pieces
                         for f in [p.footprint]]
         obj_aabb_boxes = list(boxes) + [np.stack([(a[:3] + a[3:]) / 2, (a[3:] - a[:3]) / 2])
                                         for a in floor_blocks]
         obj_aabb_boxes += [np.stack([[ (d[0] + d[2]) / 2, (d[1] + d[3]) / 2, 0.5],
                                       [(d[2] - d[0]) / 2, (d[3] - d[1]) / 2, 0.5]])
                            for d in plan.doors]
-        objects, pos, yaw, surf = _place_objects(rng, family, surfaces, obj_aabb_boxes, cap, plan)
+        objects, pos, yaw, surf, mats, looks, aabbs = _place_objects(
+            rng, task, surfaces, obj_aabb_boxes, cap, plan, hard)
         if len(objects) < cap.min_objects:
             continue
         openables = [o for p in pieces for o in p.openables]
@@ -250,6 +261,15 @@ def generate_scene(rng: np.random.Generator, family: str) -> Scene:
             continue  # RoomR: almost every scene has something to open
         scene = Scene(family, plan, pieces, boxes, rgba, openables, surfaces, objects, pos, yaw,
                       surf, openness)
+        if hard:
+            scene.room_kinds, scene.obj_material = kinds, mats
+            offsets = np.cumsum([0] + [len(p.openables) for p in pieces])
+            door_of = np.array([offsets[s.piece] + s.inside if s.inside >= 0 else -1
+                                for s in surfaces])
+            scene.openness = hd.open_wide_behind(rng, openness, surfaces, surf, door_of)
+            (scene.clutter, scene.clutter_pos, scene.clutter_yaw,
+             scene.clutter_material) = hd.place_clutter(rng, surfaces, aabbs, objects, mats,
+                                                        looks, plan.num_rooms, cap.clutter)
         if _navigable(scene):
             return scene
     raise RuntimeError("could not generate a navigable scene in 50 tries")

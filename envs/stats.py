@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from envs import levels as lv
 from envs import template as tp
 
 
@@ -32,9 +33,10 @@ def summary_of(total_changes, moved_counts, open_deltas, disp, dz, twin, pickupa
     }
 
 
-def dataset_stats(arrays: dict, family: str) -> dict:
-    """Statistics of a loaded dataset (`envs.dataset.load`)."""
-    _, lay = tp.template_model(family)
+def dataset_stats(arrays: dict, family: str, level: str = "standard") -> dict:
+    """Statistics of a loaded dataset (`envs.dataset.load`) of task family `family` at
+    `level`: RoomR's (`summary_of`) and the level's (`level_stats`)."""
+    _, lay = tp.template_model(lv.template_family(family, level))
     adr = lay.obj_qpos[:, None] + np.arange(3)
     s = arrays["scene_index"]
     goal = arrays["goal_qpos"][s][:, adr]  # (E, N, 3)
@@ -56,5 +58,50 @@ def dataset_stats(arrays: dict, family: str) -> dict:
     ch = arrays["open_changed"].astype(bool)
     deltas = np.abs(os_ - og)[ch]
     total = moved.sum(1) + ch.sum(1)
-    return summary_of(total, moved.sum(1), deltas, disp, dz, np.array(twin, bool),
-                    valid.sum(1), arrays["start_energy"], arrays["area"][s])
+    out = summary_of(total, moved.sum(1), deltas, disp, dz, np.array(twin, bool),
+                     valid.sum(1), arrays["start_energy"], arrays["area"][s])
+    return {**out, **level_stats(arrays, family, goal, start, moved)}
+
+
+def level_stats(arrays: dict, family: str, goal: np.ndarray, start: np.ndarray,
+                moved: np.ndarray) -> dict:
+    """What makes a room hard to see (`envs.levels`), per episode's room(s):
+
+    - `frac_moved_with_lookalike`: of the moved objects, those with another pickupable or
+      clutter item of the same family and palette material in the scene (0 at the standard
+      level, whose objects have no palette material);
+    - `clutter_per_room_mean`, `openables_per_room_mean`: per room (an apartment's rooms
+      counted from its room kinds; a standard `mrmir` apartment has none recorded: None);
+    - `frac_rooms_with_change_inside_openable`: episodes with a moved object whose goal or
+      start position is above a cupboard shelf (behind a door).
+    """
+    s = arrays["scene_index"]
+    n_open = arrays["open_valid"][s].astype(bool).sum(1)
+    if "room_kind" not in arrays:  # the standard level
+        return {"frac_moved_with_lookalike": 0.0 if moved.any() else None,
+                "clutter_per_room_mean": 0.0,
+                "frac_rooms_with_change_inside_openable": 0.0,
+                "openables_per_room_mean": float(np.mean(n_open)) if family == "roomr"
+                else None}
+    rooms = (arrays["room_kind"][s] >= 0).sum(1)
+    fam, mat = arrays["obj_family"][s], arrays["obj_material"][s]
+    valid = arrays["obj_valid"][s].astype(bool)
+    c_ok = arrays["clutter_valid"][s].astype(bool)
+    c_fam, c_mat = arrays["clutter_family"][s], arrays["clutter_material"][s]
+    alike = []
+    for e, i in np.argwhere(moved):
+        same = valid[e] & (fam[e] == fam[e, i]) & (mat[e] == mat[e, i])
+        same_c = c_ok[e] & (c_fam[e] == fam[e, i]) & (c_mat[e] == mat[e, i])
+        alike.append(mat[e, i] >= 0 and (same.sum() > 1 or same_c.any()))
+    box = arrays["inside_box"][s]  # (E, K, 6)
+    used = arrays["inside_open"][s] >= 0
+
+    def inside(p):  # (E, N, 3) -> (E, N) above some shelf of the scene
+        lo, hi = box[:, None, :, :3], box[:, None, :, 3:]
+        return (np.all((p[:, :, None] > lo) & (p[:, :, None] < hi), -1) & used[:, None]).any(-1)
+
+    changed_inside = (moved & (inside(goal) | inside(start))).any(1)
+    return {"frac_moved_with_lookalike": float(np.mean(alike)) if alike else None,
+            "clutter_per_room_mean": float(np.mean(c_ok.sum(1) / rooms)),
+            "frac_rooms_with_change_inside_openable": float(np.mean(changed_inside)),
+            "openables_per_room_mean": float(np.mean(n_open / rooms))}

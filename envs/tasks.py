@@ -22,11 +22,13 @@ import jax
 import mujoco
 import numpy as np
 
+from envs import levels as lv
 from envs import metrics as mt
 from envs import navigation as nav
 from envs import template as tp
 from envs import truth
-from envs.scene import Scene, try_place, yaw_half_extents
+from envs.placement import try_place, yaw_half_extents
+from envs.scene import Scene
 from envs.settle import Settler
 from envs.feasible import Feasibility
 
@@ -40,8 +42,9 @@ REJECTIONS = ("no_place", "settle", "no_shared_cell", "pickup", "snap", "open_cl
 
 
 def budgets(family: str, area: float) -> tuple[int, int]:
-    """(exploration steps, per-object navigation steps) for a scene."""
-    if family == "roomr":
+    """(exploration steps, per-object navigation steps) for a scene of a (task or template)
+    family."""
+    if lv.task_family(family) == "roomr":
         return 300, 50
     k = int(np.searchsorted(AREA_BINS, area, side="right"))
     return EXPLORE_BUDGET[k], NAV_BUDGET[k]
@@ -184,6 +187,10 @@ class SceneTasks:
     def _object_aabbs(self, qpos, skip):
         lay = self.layout
         boxes = [np.concatenate([c - h, c + h]) for c, h in self.scene.boxes]
+        for inst, p, yaw in zip(self.scene.clutter, self.scene.clutter_pos,
+                                self.scene.clutter_yaw):  # the hard level's clutter
+            he = yaw_half_extents(inst.half_extents, yaw)
+            boxes.append(np.concatenate([p - he, p + he]))
         for i in np.flatnonzero(self.fields["obj_valid"]):
             if i in skip:
                 continue

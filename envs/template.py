@@ -1,7 +1,8 @@
 """One MJCF template per family, with fixed slots, and the per-episode fields that fill them.
 
-Slots, in geom order: the floor, walls, furniture boxes, drawer boxes (slide joints), door
-panels (hinge joints), then per object a collision box followed by its visual parts (two
+Slots, in geom order: the floor, walls, furniture boxes, static clutter parts (hard-level
+templates only, `envs.levels`), drawer boxes (slide joints), door panels (hinge joints), then
+per object a collision box followed by its visual parts (two
 boxes, a sphere, a capsule). An episode fills the slots through batched model fields
 (`geom_size`, `geom_pos`, `geom_quat`, `geom_rgba`, `geom_rbound`, `body_pos`, `body_quat`)
 and `qpos`; unused slots are parked far outside the rooms, invisible (alpha 0) and held
@@ -41,6 +42,7 @@ class Layout:
     hinges: np.ndarray
     obj_collision: np.ndarray  # (N,) geom ids
     obj_parts: np.ndarray  # (N, 4) geom ids
+    clutter_parts: np.ndarray  # (C, 4) geom ids of the static clutter items (C = 0: none)
     slide_bodies: np.ndarray
     hinge_bodies: np.ndarray
     obj_bodies: np.ndarray
@@ -117,6 +119,8 @@ def template_xml(family: str, fields: dict | None = None, keyframes: dict | None
     body = [w.geom_xml("floor", "box", 1, 2)]
     body += [w.geom_xml(f"wall{i}", "box", 1, 2) for i in range(cap.walls)]
     body += [w.geom_xml(f"box{i}", "box", 1, 2) for i in range(cap.boxes)]
+    body += [w.geom_xml(f"clutter{i}_{s}", ("box" if k < 2 else s), 1, 2)
+             for i in range(cap.clutter) for k, s in enumerate(ob.PART_SLOTS)]
     for i in range(cap.slides):
         body.append(f'{w.body_open(f"slide{i}", (-100 - 3 * i, -100, PARK_Z))}'
                     f'<joint name="slide{i}" type="slide" axis="0 1 0" damping="50" armature="0.1"/>'
@@ -180,6 +184,8 @@ def template_model(family: str) -> tuple[mujoco.MjModel, Layout]:
         obj_collision=np.array([gid(f"obj{i}_col") for i in range(cap.objects)]),
         obj_parts=np.array([[gid(f"obj{i}_{s}") for s in ob.PART_SLOTS]
                             for i in range(cap.objects)]),
+        clutter_parts=np.array([[gid(f"clutter{i}_{s}") for s in ob.PART_SLOTS]
+                                for i in range(cap.clutter)], int).reshape(-1, ob.NUM_PARTS),
         slide_bodies=np.array([bid(f"slide{i}") for i in range(cap.slides)]),
         hinge_bodies=np.array([bid(f"hinge{i}") for i in range(cap.hinges)]),
         obj_bodies=np.array([bid(f"obj{i}") for i in range(cap.objects)]),

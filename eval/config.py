@@ -52,7 +52,7 @@ def parse_param_value(key: str, text: str, flag: str = "--set"):
     return v
 
 
-NOT_SETTABLE = ("agent", "family", "render_capacity")  # flags, or derived from the dataset
+NOT_SETTABLE = ("agent", "family", "level", "render_capacity")  # flags, or derived from the dataset
 
 
 def parse_sets(items) -> tuple[dict, dict]:
@@ -99,9 +99,10 @@ def load_encoder_params(path):
     return cfg, params
 
 
-def episode_config(agent: str, dataset: str, preset: str, static_over: dict) -> EP.EpisodeConfig:
+def episode_config(agent: str, dataset: str, preset: str, static_over: dict,
+                   level: str = "standard") -> EP.EpisodeConfig:
     static = dict(PRESETS[(dataset, preset)], **static_over)
-    cfg = EP.EpisodeConfig(agent=agent, family=dataset)
+    cfg = EP.EpisodeConfig(agent=agent, family=dataset, level=level)
     try:
         return dataclasses.replace(cfg, **static)
     except (TypeError, ValueError) as err:

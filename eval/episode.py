@@ -37,6 +37,7 @@ from envs import truth
 from envs.batching import per_room
 from envs.camera import CameraConfig, backproject
 from envs.objects import FAMILIES as SHAPE_FAMILIES
+from envs.levels import LEVELS, template_family
 from envs.observe import KERNELS as RENDER_KERNELS
 
 AGENTS = tuple(AGENT_REGISTRY)
@@ -61,19 +62,26 @@ class EpisodeConfig:
     settle_steps: int = 100
     use_encoder: bool = True
     family: str = "roomr"
+    level: str = "standard"  # of the dataset (`envs.levels`): which template its rooms fill
     render_capacity: tuple[int, ...] | None = None  # from the dataset (`for_dataset`)
     render_kernel: str = "scan"  # frame search: scan, pallas, pallas-shade (RENDER_KERNELS)
 
     def __post_init__(self):
         for name, value, allowed in (("agent", self.agent, tuple(AGENT_REGISTRY)),
                                      ("family", self.family, tuple(MAP_CELLS)),
+                                     ("level", self.level, LEVELS),
                                      ("match_method", self.match_method, METHODS),
                                      ("render_kernel", self.render_kernel, RENDER_KERNELS)):
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got '{value}'")
 
+    @property
+    def template(self) -> str:
+        """The template family of the dataset's rooms (`envs.levels.template_family`)."""
+        return template_family(self.family, self.level)
+
     def env(self) -> E.EnvConfig:
-        return E.EnvConfig(self.family, CameraConfig(resolution=self.resolution),
+        return E.EnvConfig(self.template, CameraConfig(resolution=self.resolution),
                            render_capacity=self.render_capacity,
                            render_kernel=self.render_kernel)
 
@@ -82,11 +90,11 @@ class EpisodeConfig:
         (exact for every room of `arrays`; see `envs.observe.render_capacity`)."""
         from envs.observe import render_capacity
 
-        cap = render_capacity(self.family, np.asarray(arrays["geom_rgba"]))
+        cap = render_capacity(self.template, np.asarray(arrays["geom_rgba"]))
         return dataclasses.replace(self, render_capacity=cap)
 
     def layout(self):
-        return tp.template_model(self.family)[1]
+        return tp.template_model(self.template)[1]
 
     def explore(self) -> ExploreConfig:
         # Lattice cell a <-> world 0.25 (a - 1): cell centres on the simulator's lattice.
@@ -147,7 +155,7 @@ def _walkthrough_truth(close, seen, obs, sim, cfg: EpisodeConfig):
     lay = cfg.layout()
     gid = sim.geom_id.reshape(-1)
     pts = backproject(obs.depth, obs.pose, cfg.env().camera).reshape(-1, 3)
-    geom_obj = jnp.asarray(E.geom_object_slots(cfg.family))
+    geom_obj = jnp.asarray(E.geom_object_slots(cfg.template))
     slot = jnp.where(gid >= 0, geom_obj[jnp.maximum(gid, 0)], -1)
     d = jnp.linalg.norm(pts[:, :2] - obs.pose[:2], axis=-1)
     close = close.at[jnp.where(slot >= 0, slot, lay.cap.objects)].min(d, mode="drop")

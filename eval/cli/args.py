@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import re
 
+from envs.levels import LEVELS
 from eval.errors import UsageError
 
 __all__ = ["Parser", "UsageError", "agent_help", "positive_int", "int_at_least"]
@@ -67,6 +68,8 @@ def add_feasibility_args(p) -> None:
                    help="check rows 0, stride, 2 stride, ... (default 1)")
     p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     p.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    p.add_argument("--level", default="standard", choices=LEVELS,
+                   help="generator level (default standard)")
     p.add_argument("--json", default=None, help="also write the record to this file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--workers", type=positive_int("--workers"), default=1,

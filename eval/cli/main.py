@@ -18,6 +18,7 @@ import sys
 from eval.cli.args import (Parser, UsageError, add_feasibility_args, agent_help, int_at_least,
                            positive_int)
 from eval.cli.bench_args import ENCODER_BATCH, add_bench
+from envs.levels import LEVELS
 
 TRAIN_EPOCHS = 100  # train.train_encoder.DEFAULT_EPOCHS (tests/test_train.py checks they agree)
 
@@ -28,6 +29,9 @@ def _add_dataset_args(p, episodes_default=None):
     p.add_argument("--episodes", type=positive_int("--episodes"), default=episodes_default,
                    help="first N episodes of the split (default: %(default)s; none = all)")
     p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+    p.add_argument("--level", default="standard", choices=LEVELS,
+                   help="generator level: standard (default) or hard (household palette, "
+                   "look-alikes, clutter, objects in cupboards; docs/SIMULATOR.md)")
 
 
 def _add_eval_args(e, out_default, agent=True):
@@ -115,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--encoder", default=None, help="encoder checkpoint (default: shipped)")
     v.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     v.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    v.add_argument("--level", default="standard", choices=LEVELS, help="generator level "
+                   "(default standard)")
     v.add_argument("--no-video", action="store_true", help="PNG figures only")
     v.add_argument("--out", required=True, help="output folder")
     _leaf(v, "eval.jobs.visualize:run")
@@ -128,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fovy", type=float, default=90.0, help="vertical field of view, deg (90)")
     r.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     r.add_argument("--data", default=None, help="read this dataset folder instead of generating")
+    r.add_argument("--level", default="standard", choices=LEVELS, help="generator level "
+                   "(default standard)")
     r.add_argument("--out", required=True, help="output folder")
     _leaf(r, "eval.jobs.render:run")
 

@@ -19,7 +19,8 @@ def generate(args) -> int:
         raise ds.DatasetError(f"Unknown physics '{args.physics}'; known: "
                               f"{', '.join(ds.PHYSICS)}.")
     arrays, manifest = generate_with_progress(args.dataset, args.split, args.episodes, args.seed,
-                                              workers=args.workers, physics=args.physics)
+                                              workers=args.workers, physics=args.physics,
+                                              level=args.level)
     write_dataset(args.out, arrays, manifest)
     print(f"wrote {manifest['num_episodes']} {args.dataset}/{args.split} episodes to {args.out} "
           f"in {time.perf_counter() - t0:.1f} s")
@@ -28,9 +29,11 @@ def generate(args) -> int:
 
 def dataset_stats(args) -> int:
     episodes = args.episodes if args.episodes or args.data else 200
-    arrays, manifest = get_dataset(args.dataset, args.split, episodes, args.seed, args.data)
-    stats = compute_stats(arrays, manifest["family"])
+    arrays, manifest = get_dataset(args.dataset, args.split, episodes, args.seed, args.data,
+                                   args.level)
+    stats = compute_stats(arrays, manifest["family"], manifest["level"])
     stats["dataset"], stats["split"] = manifest["family"], manifest["split"]
+    stats["level"] = manifest["level"]
     if args.json:
         print(json.dumps(stats, sort_keys=True))
     else:

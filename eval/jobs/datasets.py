@@ -26,29 +26,38 @@ def check_writable(folder: str) -> None:
     os.remove(probe)
 
 
-def generate_with_progress(family, split, episodes, seed, workers=None, physics="c"):
+def generate_with_progress(family, split, episodes, seed, workers=None, physics="c",
+                           level="standard"):
     n = ds.check_request(family, split, episodes)
-    with tqdm(total=n, desc=f"generate {family}/{split}", unit="ep", leave=False) as bar:
+    name = family + ("" if level == "standard" else f"/{level}")
+    with tqdm(total=n, desc=f"generate {name}/{split}", unit="ep", leave=False) as bar:
         return ds.generate(family, split, episodes, seed, workers=workers, progress=bar.update,
-                           physics=physics)
+                           physics=physics, level=level)
 
 
-def get_dataset(family, split, episodes, seed, data=None):
-    """(arrays, manifest) from `data` if given, else from the cache (generating it once)."""
+def get_dataset(family, split, episodes, seed, data=None, level="standard"):
+    """(arrays, manifest) from `data` if given (its level must be `level`), else from the
+    cache (generating it once)."""
     if data:
         arrays, manifest = ds.load(data)
         if episodes is not None and episodes > manifest["num_episodes"]:
             raise ds.DatasetError(f"--episodes {episodes} exceeds the {manifest['num_episodes']} "
                                   f"episodes in '{data}'.")
+        if manifest["level"] != level:
+            raise ds.DatasetError(f"--data '{data}' holds a dataset of level "
+                                  f"{manifest['level']}, not {level}; pass --level "
+                                  f"{manifest['level']}.")
         return arrays, manifest
     n = ds.check_request(family, split, episodes)
-    folder = os.path.join(cache_dir(), f"{family}-{split}-seed{seed}-n{n}-v{ds.GENERATOR_VERSION}")
+    tag = "" if level == "standard" else f"-{level}"
+    folder = os.path.join(cache_dir(),
+                          f"{family}{tag}-{split}-seed{seed}-n{n}-v{ds.GENERATOR_VERSION}")
     if os.path.exists(os.path.join(folder, "manifest.json")):
         try:
             return ds.load(folder)
         except ds.DatasetError:
             pass  # stale or damaged cache entry: regenerate it
-    arrays, manifest = generate_with_progress(family, split, n, seed)
+    arrays, manifest = generate_with_progress(family, split, n, seed, level=level)
     try:
         write_dataset(folder, arrays, manifest)
     except OSError:

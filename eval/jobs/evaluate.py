@@ -37,7 +37,7 @@ def prepare(args, command: str, extra: dict | None = None):
     C.check_agent(args.agent)
     check_request(args.dataset, args.split, args.episodes)
     params_over, static_over = C.parse_sets(args.set)
-    cfg = C.episode_config(args.agent, args.dataset, args.preset, static_over)
+    cfg = C.episode_config(args.agent, args.dataset, args.preset, static_over, args.level)
     mesh = sharding.batch_mesh(args.batch, args.devices)
     enc_cfg, enc_params = (None, None)
     if C.needs_encoder(args.agent):
@@ -45,12 +45,14 @@ def prepare(args, command: str, extra: dict | None = None):
     # the cheap checks above come before a dataset may be generated, and every check before
     # the folder is claimed: a mistyped option leaves no config.json behind that would
     # refuse the corrected command as a different run
-    arrays, manifest = get_dataset(args.dataset, args.split, args.episodes, args.seed, args.data)
+    arrays, manifest = get_dataset(args.dataset, args.split, args.episodes, args.seed, args.data,
+                                   args.level)
     if manifest["family"] != args.dataset:
         raise UsageError(f"--data '{args.data}' holds a {manifest['family']} dataset, not "
                          f"{args.dataset}.")
     cfg = cfg.for_dataset(arrays)
-    config = {"command": command, "dataset": args.dataset, "split": args.split,
+    config = {"command": command, "dataset": args.dataset, "level": args.level,
+              "split": args.split,
               "episodes": args.episodes, "seed": args.seed, "agent": args.agent,
               "data": args.data, "batch": args.batch, "encoder": args.encoder,
               "params": params_over, "episode_config": dataclasses.asdict(cfg),
@@ -86,7 +88,8 @@ def run(args) -> int:
     metrics["eval/devices"] = int(mesh.devices.size)
     metrics["eval/encoder"] = None if enc_cfg is None else (args.encoder or "shipped default")
     write_json_atomic(os.path.join(args.out, "metrics.json"), metrics)
-    R.print_table(f"{args.agent} agent on {args.dataset}/{args.split}, {len(all_rows)} episodes "
+    level = "" if args.level == "standard" else f" ({args.level} level)"
+    R.print_table(f"{args.agent} agent on {args.dataset}/{args.split}{level}, {len(all_rows)} episodes "
                 f"-> {args.out}", metrics)
     R.print_execution(metrics)
     return 0

@@ -238,8 +238,8 @@ def run(a) -> dict:
         raise UsageError(f"--episodes {a.episodes} with --stride {a.stride} needs {need} "
                          f"episodes, but {a.dataset}/{a.split} has {total}.")
     arrays, manifest = get_dataset(a.dataset, a.split, a.episodes if a.stride == 1 else None,
-                                   a.seed, a.data)
-    family = manifest["family"]
+                                   a.seed, a.data, a.level)
+    family = ds.template_family_of(manifest)
     have = len(arrays["episode_id"])
     if need is None:  # every stride-th row of what there is
         need = (-(-have // a.stride) - 1) * a.stride + 1
@@ -247,7 +247,8 @@ def run(a) -> dict:
         raise UsageError(f"--episodes {a.episodes} with --stride {a.stride} needs {need} "
                          f"episodes, but the dataset has {have}.")
     rows = list(range(0, need, a.stride))
-    rec = {"dataset": family, "split": manifest.get("split", a.split),
+    rec = {"dataset": manifest["family"], "level": manifest["level"],
+           "split": manifest.get("split", a.split),
            "seed": manifest.get("seed", a.seed), "stride": a.stride,
            "rows": [rows[0], rows[-1]],
            "method": {"camera_height_m": CAMERA_HEIGHT, "lattice_m": LATTICE,

@@ -58,8 +58,8 @@ def run(args) -> int:
                          f"{args.dataset}/{args.split}, got {args.episode}.")
     check_writable(args.out)
     arrays, manifest = get_dataset(args.dataset, args.split, args.episode + 1, args.seed,
-                                   args.data)
-    family = manifest["family"]
+                                   args.data, args.level)
+    family = ds.template_family_of(manifest)
     rows = np.flatnonzero(arrays["episode_id"] == args.episode)
     if len(rows) == 0:
         raise UsageError(f"Episode {args.episode} is not in the dataset.")

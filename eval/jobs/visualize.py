@@ -276,7 +276,7 @@ def _load_task(args):
 
     k = args.episode
     arrays, manifest = get_dataset(args.dataset, args.split, None if args.data else k + 1,
-                                   args.seed, args.data)
+                                   args.seed, args.data, args.level)
     if manifest["family"] != args.dataset:
         raise UsageError(f"--data '{args.data}' holds a {manifest['family']} dataset, not "
                          f"{args.dataset}.")
@@ -303,7 +303,7 @@ def run(args) -> int:
         raise UsageError(f"--episode must be between 0 and {total - 1} for "
                          f"{args.dataset}/{args.split}, got {args.episode}.")
     params_over, static_over = C.parse_sets(args.set)
-    cfg = C.episode_config(args.agent, args.dataset, args.preset, static_over)
+    cfg = C.episode_config(args.agent, args.dataset, args.preset, static_over, args.level)
     check_writable(args.out)
     print(f"visualize: {args.agent} agent, {args.dataset}/{args.split} episode {args.episode}",
           flush=True)
