@@ -1,10 +1,11 @@
 """The CAVR agent (CVPR 2024), one room, vmapped outside: one entry per phase.
 
 - `walkthrough_step`: closer-aligned exploration of the goal room (`cavr_jax.exploration`);
-  the agent keeps every walkthrough frame (depth, RGB, pose) in its own memory.
+  the agent keeps every walkthrough frame (depth, RGB, pose) in its own memory, every
+  `frame_stride`-th pixel of it (`ExploreConfig.keep_frame`).
 - `start_unshuffle` / `unshuffle_step`: the retrace of the recorded walkthrough poses
   (`cavr_jax.retrace`); at each unshuffle frame aligned with a walkthrough frame the two
-  depth frames update the diff-cloud (`cavr_jax.changes`). The step reports which
+  depth frames, both as kept, update the diff-cloud (`cavr_jax.changes`). The step reports which
   walkthrough frame it aligned to (`info["aligned_frame"]`, -1 for none).
 - `plan`: entities of both diff-cloud parts (DBSCAN, PointNet++ embeddings), the
   maximum-weight matching, and the rearrangement goals: matched pairs first (pick at the
@@ -19,8 +20,9 @@ its state is a pytree of fixed-shape arrays; thresholds are traced (`AgentParams
 sweep is a `vmap`. Observations are `envs.env.Observation`-like (attributes `rgb`, `depth`,
 `pose`, `action_success`, `holding`); this package never imports `envs`.
 
-Memory of the walkthrough frames: `T_w * H * W * (4 + 3) + 20 T_w` bytes (float32 depth,
-uint8 RGB, pose), `T_w = walk budget + 1`.
+Memory of the walkthrough frames: `T_w * (H / k) * (W / k) * (4 + 3) + 20 T_w` bytes
+(float32 depth, uint8 RGB, pose), `T_w = walk budget + 1`, `k = frame_stride`
+(`walk_frames_bytes`).
 """
 
 from __future__ import annotations
@@ -74,9 +76,15 @@ class AgentConfig:
 class WalkFrames(NamedTuple):
     """The agent's memory of its walkthrough: frame `t` at row `t` (T_w rows)."""
 
-    depth: Array  # (T_w, H, W) float32
-    rgb: Array  # (T_w, H, W, 3) uint8
+    depth: Array  # (T_w, H / k, W / k) float32, k = ExploreConfig.frame_stride
+    rgb: Array  # (T_w, H / k, W / k, 3) uint8
     pose: Array  # (T_w, 5) float32
+
+
+def walk_frames_bytes(x: ExploreConfig) -> int:
+    """Bytes of the walkthrough frames the agent keeps (`WalkFrames`) under config `x`."""
+    k = x.kept_intr
+    return x.walk_capacity * (k.height * k.width * (4 + 3) + 5 * 4)
 
 
 class PlanInputs(NamedTuple):
@@ -113,7 +121,7 @@ class CAVRAgent:
     def init(self, key: Array) -> CAVRState:
         """Fresh state; `key` a legacy (2,) uint32 key (the coverage policy draws from it)."""
         x = self.cfg.explore
-        t, h, w = x.walk_capacity, x.intr.height, x.intr.width
+        t, h, w = x.walk_capacity, x.kept_intr.height, x.kept_intr.width
         frames = WalkFrames(jnp.zeros((t, h, w), jnp.float32), jnp.zeros((t, h, w, 3), jnp.uint8),
                             jnp.zeros((t, 5), jnp.float32))
         k = self.cfg.max_goals
@@ -131,9 +139,10 @@ class CAVRAgent:
         t = jnp.minimum(nav.step, state.frames.pose.shape[0] - 1)
         keep = ~nav.done  # a room that emitted DONE keeps its frames
         fr = state.frames
+        x = self.cfg.explore
         frames = WalkFrames(
-            fr.depth.at[t].set(jnp.where(keep, obs.depth, fr.depth[t])),
-            fr.rgb.at[t].set(jnp.where(keep, obs.rgb, fr.rgb[t])),
+            fr.depth.at[t].set(jnp.where(keep, x.keep_frame(obs.depth), fr.depth[t])),
+            fr.rgb.at[t].set(jnp.where(keep, x.keep_frame(obs.rgb), fr.rgb[t])),
             fr.pose.at[t].set(jnp.where(keep, obs.pose.astype(jnp.float32), fr.pose[t])))
         walk = exploration.coverage_step if self.walk_policy == "coverage" else \
             exploration.explore_step
@@ -163,8 +172,8 @@ class CAVRAgent:
             # features of the aligned walkthrough frame, computed here rather than stored for
             # every frame: (T_w, H, W, F) float32 would be the largest buffer of the episode
             state.cloud, fr.depth[kk], features.pixel_features(fr.rgb[kk]), fr.pose[kk],
-            obs.depth, features.pixel_features(obs.rgb), obs.pose, k >= 0, x.intr,
-            params.change_threshold, self.cfg.diff)
+            x.keep_frame(obs.depth), features.pixel_features(x.keep_frame(obs.rgb)), obs.pose,
+            k >= 0, x.kept_intr, params.change_threshold, self.cfg.diff)
         info = {"aligned_frame": k, "moved_count": cloud.moved.count,
                 "protruding_count": cloud.protruding.count}
         return state._replace(nav=nav, cloud=cloud), action, info

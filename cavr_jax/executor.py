@@ -138,8 +138,9 @@ def height_map(depth, pose, intr: Intrinsics, mcfg: MapConfig, top=None):
 
 
 def init_exec_state(pick, place, valid, cfg: ExploreConfig, frames=None) -> ExecState:
-    """Goals (invalid rows are skipped); `frames`: the walkthrough's `(depth (T, H, W), pose
-    (T, 5))`, which start the height map and say where each target was seen from."""
+    """Goals (invalid rows are skipped); `frames`: the walkthrough's kept `(depth (T, H, W),
+    pose (T, 5))` (`ExploreConfig.keep_frame`), which start the height map and say where each
+    target was seen from."""
     z = jnp.int32(0)
     pick, place = jnp.asarray(pick, jnp.float32), jnp.asarray(place, jnp.float32)
     k = jnp.asarray(valid).shape[0]
@@ -148,7 +149,7 @@ def init_exec_state(pick, place, valid, cfg: ExploreConfig, frames=None) -> Exec
         seen = jnp.zeros((k, 2) + cfg.lat_shape, bool)
     else:
         depth, pose = frames
-        top = height_map(depth, pose, cfg.intr, cfg.map)
+        top = height_map(depth, pose, cfg.kept_intr, cfg.map)
         tol = jnp.asarray(WALK_TOLERANCE)
         seen = jax.vmap(lambda pts: jax.vmap(
             lambda t, e: seen_from(depth, pose, t, e, cfg))(pts, tol))(jnp.stack([pick, place], 1))
@@ -248,9 +249,9 @@ def in_view(depth, pose, target, tolerance, intr: Intrinsics):
 
 
 def seen_from(depth, pose, target, tolerance, cfg: ExploreConfig):
-    """(Lx, Ly) bool: lattice cells from which a recorded frame (`depth` (T, H, W) at `pose`
-    (T, 5); all-zero depth rows are empty) shows `target` in view (`in_view`)."""
-    vis = jax.vmap(lambda d, p: in_view(d, p, target, tolerance, cfg.intr))(depth, pose)
+    """(Lx, Ly) bool: lattice cells from which a kept walkthrough frame (`depth` (T, H, W) at
+    `pose` (T, 5); all-zero depth rows are empty) shows `target` in view (`in_view`)."""
+    vis = jax.vmap(lambda d, p: in_view(d, p, target, tolerance, cfg.kept_intr))(depth, pose)
     vis = vis & (depth.max(axis=(1, 2)) > 0)
     cell = world_to_lattice(pose[:, :2], cfg.map, cfg.lattice)
     lx, ly = cfg.lat_shape

@@ -40,6 +40,8 @@ class ExploreConfig:
 
     Attributes:
       map, lattice, intr: map grid, planning lattice, camera intrinsics.
+      frame_stride: the walkthrough frames are kept every `frame_stride`-th pixel of each
+        row and column (`keep_frame`; `kept_intr`); 1 keeps them whole.
       budget: walkthrough actions (T_w = budget + 1 frames); retrace_budget: T_u actions.
       num_iters: planner rounds (bounds the straight runs of a path).
       look_around: action ids of a sweep; walk_pitch_deg: a multiple of 30.
@@ -48,6 +50,7 @@ class ExploreConfig:
     map: MapConfig = dataclasses.field(default_factory=MapConfig)
     lattice: LatticeConfig = dataclasses.field(default_factory=LatticeConfig)
     intr: Intrinsics = dataclasses.field(default_factory=Intrinsics)
+    frame_stride: int = 1
     budget: int = 300
     retrace_budget: int = 300
     num_iters: int = 12
@@ -67,6 +70,22 @@ class ExploreConfig:
     @property
     def lat_shape(self) -> tuple[int, int]:
         return lattice_shape(tuple(self.map.shape), self.lattice)
+
+    @property
+    def kept_intr(self) -> Intrinsics:
+        """Intrinsics of the kept walkthrough frames (`keep_frame`)."""
+        k = self.frame_stride
+        return dataclasses.replace(self.intr, width=self.intr.width // k,
+                                   height=self.intr.height // k)
+
+    def keep_frame(self, image: Array) -> Array:
+        """(H, W, ...) camera image -> (H / k, W / k, ...) kept image, k = `frame_stride`:
+        pixel (i, j) is the camera's (k i + o, k j + o), o = (k - 1) // 2, the pixel
+        nearest the block's centre (exact for odd k; half a camera pixel off for even k,
+        the same offset in both phases' frames)."""
+        k = self.frame_stride
+        o = (k - 1) // 2
+        return image if k == 1 else image[o::k, o::k]
 
     @property
     def walk_capacity(self) -> int:

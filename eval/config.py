@@ -21,6 +21,11 @@ PRESETS = {
                          "rearrange_steps": 250, "diff_capacity": 2048, "settle_steps": 60},
     ("mrmir", "full"): {"walk_steps": 800, "unshuffle_steps": 800, "rearrange_steps": 600,
                         "diff_capacity": 4096},
+    # RoomR's 224x224 frames and budgets; the agent keeps every 4th walkthrough pixel (56x56
+    # frames: 6.6 MB a room instead of 106 MB), the diff-cloud sized for them
+    ("roomr", "paper"): {"resolution": 224, "frame_stride": 4, "diff_capacity": 4096},
+    ("mrmir", "paper"): {"resolution": 224, "frame_stride": 4, "walk_steps": 800,
+                         "unshuffle_steps": 800, "rearrange_steps": 600, "diff_capacity": 4096},
 }
 
 

@@ -51,6 +51,7 @@ class EpisodeConfig:
 
     agent: str = "cavr"
     resolution: int = 32
+    frame_stride: int = 1  # the agent keeps every k-th walkthrough pixel (ExploreConfig)
     walk_steps: int = 300
     unshuffle_steps: int = 300
     rearrange_steps: int = 300
@@ -74,6 +75,11 @@ class EpisodeConfig:
                                      ("render_kernel", self.render_kernel, RENDER_KERNELS)):
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got '{value}'")
+        if self.resolution < 8 or self.frame_stride < 1 or self.resolution % self.frame_stride \
+                or self.resolution // self.frame_stride < 8:
+            raise ValueError(f"resolution must be at least 8 and a multiple of frame_stride "
+                             f"with at least 8 kept pixels a side, got resolution="
+                             f"{self.resolution}, frame_stride={self.frame_stride}")
 
     @property
     def template(self) -> str:
@@ -102,7 +108,7 @@ class EpisodeConfig:
         m = MapConfig(shape=(n, n), origin=(-0.275, -0.275))
         return ExploreConfig(
             map=m, lattice=LatticeConfig(), intr=Intrinsics(self.resolution, self.resolution),
-            budget=self.walk_steps, retrace_budget=self.unshuffle_steps)
+            frame_stride=self.frame_stride, budget=self.walk_steps, retrace_budget=self.unshuffle_steps)
 
     def diff(self) -> changes.DiffCloudConfig:
         return changes.DiffCloudConfig(capacity=self.diff_capacity,

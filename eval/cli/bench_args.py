@@ -109,7 +109,7 @@ def _program_options(p) -> None:
     """The episode program's options (`eval.bench.episode.setup` reads them)."""
     p.add_argument("--batch", type=positive_int("--batch"), default=32,
                    help="rooms per program call (32)")
-    p.add_argument("--preset", default="quick", choices=("quick", "full"))
+    p.add_argument("--preset", default="quick", choices=("quick", "full", "paper"))
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--agent", default="cavr", help=agent_help())
     p.add_argument("--split", default="test")

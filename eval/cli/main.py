@@ -40,9 +40,10 @@ def _add_eval_args(e, out_default, agent=True):
         e.add_argument("--agent", default="cavr", help=agent_help())
     e.add_argument("--batch", type=positive_int("--batch"), default=8,
                    help="rooms per batch of the compiled episode program (default 8)")
-    e.add_argument("--preset", default="quick", choices=("quick", "full"),
-                   help="quick (default: 24x24 frames, short stages, minutes on a CPU) or "
-                   "full (32x32, RoomR budgets: 300-step walkthrough and unshuffle)")
+    e.add_argument("--preset", default="quick", choices=("quick", "full", "paper"),
+                   help="quick (default: 24x24 frames, short stages, minutes on a CPU), "
+                   "full (32x32, RoomR budgets: 300-step walkthrough and unshuffle) or paper "
+                   "(RoomR's 224x224 frames and budgets; a GPU's work)")
     e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="agent parameter (epsilon_d, change_threshold, dbscan_eps, "
                    "dbscan_min_samples, min_weight, label_noise, match_weights) or episode "
@@ -112,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--split", default="test", help="train, val or test (default test)")
     v.add_argument("--episode", type=int, required=True, help="episode id within the split")
     v.add_argument("--agent", default="cavr", help=agent_help(exclude=("null",)))
-    v.add_argument("--preset", default="quick", choices=("quick", "full"),
+    v.add_argument("--preset", default="quick", choices=("quick", "full", "paper"),
                    help="stage lengths and frame size, as in cavr eval (default quick)")
     v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="agent parameter or episode setting, as in cavr eval")

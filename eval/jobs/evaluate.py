@@ -18,6 +18,7 @@ import jax
 
 from eval import config as C
 from eval import episode as EP
+from eval import memory
 from eval import results as R
 from eval.errors import UsageError
 from eval.jobs.datasets import get_dataset
@@ -39,6 +40,7 @@ def prepare(args, command: str, extra: dict | None = None):
     params_over, static_over = C.parse_sets(args.set)
     cfg = C.episode_config(args.agent, args.dataset, args.preset, static_over, args.level)
     mesh = sharding.batch_mesh(args.batch, args.devices)
+    memory.check_fits(cfg, args.batch // mesh.devices.size)  # before any data or compile
     enc_cfg, enc_params = (None, None)
     if C.needs_encoder(args.agent):
         enc_cfg, enc_params = C.load_encoder_params(args.encoder)
