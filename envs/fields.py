@@ -175,7 +175,6 @@ def _household_surfaces(scene, lay, rng, rgba, tex, open_piece) -> None:
 
 
 MAX_ROOMS = 8
-INSIDE_SLOTS = {"roomr_hard": 16, "mrmir_hard": 40}
 HARD_SCENE_KEYS = ("obj_material", "clutter_valid", "clutter_family", "clutter_material",
                    "clutter_pos", "room_kind", "inside_box", "inside_open")
 
@@ -185,15 +184,16 @@ def hard_fields(scene: Scene, lay, open_order) -> dict:
     pickupables and clutter, clutter families and positions, room kinds, and the cupboard
     shelves (`inside_box`: (K, 6) lo, hi of the space above a shelf; `inside_open`: the
     openable slot of the door in front of it, -1 unused)."""
-    cap, fam = lay.cap, scene.family
+    cap = lay.cap
+    k_max = 3 * cap.hinges  # a cupboard has at most 3 shelves, each behind one of its doors
     n_c = len(scene.clutter)
     out = {"obj_material": np.full(cap.objects, -1), "clutter_valid": np.zeros(cap.clutter, bool),
            "clutter_family": np.full(cap.clutter, -1),
            "clutter_material": np.full(cap.clutter, -1),
            "clutter_pos": np.zeros((cap.clutter, 3)),
            "room_kind": np.full(MAX_ROOMS, -1),
-           "inside_box": np.zeros((INSIDE_SLOTS[fam], 6)),
-           "inside_open": np.full(INSIDE_SLOTS[fam], -1)}
+           "inside_box": np.zeros((k_max, 6)),
+           "inside_open": np.full(k_max, -1)}
     out["obj_material"][:len(scene.objects)] = scene.obj_material
     out["clutter_valid"][:n_c] = True
     out["clutter_family"][:n_c] = [c.family for c in scene.clutter]
@@ -204,7 +204,7 @@ def hard_fields(scene: Scene, lay, open_order) -> dict:
     offsets = np.cumsum([0] + [len(p.openables) for p in scene.pieces])
     k = 0
     for s in scene.surfaces:
-        if s.inside < 0 or k >= INSIDE_SLOTS[fam]:
+        if s.inside < 0:
             continue
         out["inside_box"][k] = [*s.rect[:2], s.z, *s.rect[2:], s.z + s.clearance]
         out["inside_open"][k] = slot_of[int(offsets[s.piece] + s.inside)]
