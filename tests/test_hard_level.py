@@ -147,3 +147,27 @@ def test_cli_level_option(tmp_path, hard_small):
     assert one_sentence(r) and "level hard, not standard; pass --level hard" in r.stderr
     r = cli("eval", "--level", "easy")
     assert one_sentence(r) and "--level" in r.stderr and "easy" in r.stderr
+
+
+def test_hard_rooms_render_their_clutter(hard_small):
+    """The renderer draws a hard room's clutter (static geoms of the hard template) from where
+    the agent can stand."""
+    import jax.numpy as jnp
+
+    from envs import observe
+    from envs.camera import CameraConfig
+
+    arrays, _ = hard_small
+    f = ds.episode_fields(arrays, 0)
+    _, lay = tp.template_model("roomr_hard")
+    cells = np.argwhere(f["reachable"])[::7][:6]
+    poses = np.array([[0.25 * i, 0.25 * j, 1.5, h * np.pi / 2, -np.pi / 6] for i, j in cells
+                      for h in range(4)], np.float32)
+    dev = observe.device_fields(f)
+    frames = observe.batched_render("roomr_hard", CameraConfig(resolution=24))(
+        {k: jnp.broadcast_to(v, (len(poses),) + v.shape) for k, v in dev.items()},
+        jnp.broadcast_to(jnp.asarray(f["goal_qpos"], jnp.float32), (len(poses), lay.nq)),
+        jnp.asarray(poses))
+    gid = np.asarray(frames["geom_id"])
+    assert np.isin(gid, lay.clutter_parts.ravel()).sum() > 0
+    assert np.isin(gid, lay.obj_parts.ravel()).sum() > 0
