@@ -23,8 +23,8 @@ import numpy as np
 from eval.errors import UsageError
 
 PIXEL_BYTES = 400  # per camera pixel: rays, hits, shading, back-projection
-PAIR_BYTES = 10  # per pair of diff-cloud capacity: distances and adjacency, both parts
-MAP_CELL_BYTES = 128  # per 5 cm map cell: map updates, the planner's sweeps
+PAIR_BYTES = 16  # per pair of diff-cloud capacity: distances and adjacency, both parts
+MAP_CELL_BYTES = 32  # per 5 cm map cell: map updates, the planner's sweeps
 HEADROOM = 0.8  # of the device's memory a batch may plan to use
 
 
