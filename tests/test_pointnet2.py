@@ -45,9 +45,12 @@ def fps_reference(points, valid, num_samples, start_index):
     )
 
 
-# Generic floats, and a coarse grid whose exact squared distances make many ties.
+# Generic floats, and a coarse grid whose exact squared distances make many ties. XLA on the
+# CPU flushes subnormal floats to zero and NumPy does not, so coordinates under 1e-6 in size
+# are 0 here: squared distances of smaller ones can be subnormal (hypothesis found 2.9e-21).
 cloud = st.one_of(
-    hnp.arrays(np.float32, (N_POINTS, 3), elements=st.floats(-4.0, 4.0, width=32)),
+    hnp.arrays(np.float32, (N_POINTS, 3), elements=st.floats(-4.0, 4.0, width=32).map(
+        lambda x: 0.0 if abs(x) < 1e-6 else x)),
     hnp.arrays(np.float32, (N_POINTS, 3), elements=st.integers(-4, 4).map(lambda i: i / 2)),
 )
 
