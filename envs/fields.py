@@ -15,6 +15,7 @@ import numpy as np
 from envs import levels as lv
 from envs import objects as ob
 from envs.furniture import ROOM_KINDS
+from envs.hard import doors_of_surfaces
 from envs import template as tp
 from envs.scene import Scene
 
@@ -201,13 +202,13 @@ def hard_fields(scene: Scene, lay, open_order) -> dict:
     out["clutter_pos"][:n_c] = scene.clutter_pos
     out["room_kind"][:len(scene.room_kinds)] = [ROOM_KINDS.index(k) for k in scene.room_kinds]
     slot_of = dict(open_order)  # scene openable index -> template slot
-    offsets = np.cumsum([0] + [len(p.openables) for p in scene.pieces])
+    door_of = doors_of_surfaces(scene.pieces, scene.surfaces)
     k = 0
-    for s in scene.surfaces:
-        if s.inside < 0:
+    for s, door in zip(scene.surfaces, door_of):
+        if door < 0:
             continue
         out["inside_box"][k] = [*s.rect[:2], s.z, *s.rect[2:], s.z + s.clearance]
-        out["inside_open"][k] = slot_of[int(offsets[s.piece] + s.inside)]
+        out["inside_open"][k] = slot_of[int(door)]
         k += 1
     return out
 

@@ -25,6 +25,11 @@ class Surface:
     piece: int  # -1 for the floor
     inside: int = -1  # the piece's openable that closes this surface in (cupboards), or -1
 
+    @property
+    def area(self) -> float:
+        """Of the rectangle (negative for an empty one)."""
+        return (self.rect[2] - self.rect[0]) * (self.rect[3] - self.rect[1])
+
 
 @dataclasses.dataclass
 class Openable:

@@ -58,8 +58,7 @@ def draw_objects(rng: np.random.Generator, n: int, family: str):
 def surface_weights(surfaces) -> np.ndarray:
     """Placement weights of pickupables: area, the floor at `FLOOR_WEIGHT`, cupboard shelves
     at `INSIDE_WEIGHT`."""
-    w = np.array([max((s.rect[2] - s.rect[0]) * (s.rect[3] - s.rect[1]), 0) *
-                  (FLOOR_WEIGHT if s.piece == -2 else INSIDE_WEIGHT if s.inside >= 0 else 1.0)
+    w = np.array([max(s.area, 0) * (FLOOR_WEIGHT if s.piece == -2 else INSIDE_WEIGHT if s.inside >= 0 else 1.0)
                   for s in surfaces])
     return w / w.sum()
 
@@ -75,8 +74,7 @@ def place_clutter(rng, surfaces, aabbs, objects, obj_material, obj_looks, num_ro
         idx = [k for k, s in enumerate(surfaces) if s.room == room and s.piece >= 0]
         if not idx:
             continue
-        area = np.array([max((surfaces[k].rect[2] - surfaces[k].rect[0])
-                             * (surfaces[k].rect[3] - surfaces[k].rect[1]), 1e-4) for k in idx])
+        area = np.array([max(surfaces[k].area, 1e-4) for k in idx])
         want = int(np.clip(rng.poisson(mean), lo, hi))
         for _ in range(want):
             if len(items) >= capacity:
@@ -97,6 +95,12 @@ def place_clutter(rng, surfaces, aabbs, objects, obj_material, obj_looks, num_ro
                 mats.append(mat)
     return (items, np.array(pos).reshape(-1, 3), np.array(yaw, float),
             np.array(mats, int))
+
+
+def doors_of_surfaces(pieces, surfaces) -> np.ndarray:
+    """(S,) the scene openable index of the door in front of each surface, -1 for none."""
+    offsets = np.cumsum([0] + [len(p.openables) for p in pieces])
+    return np.array([offsets[s.piece] + s.inside if s.inside >= 0 else -1 for s in surfaces])
 
 
 def open_wide_behind(rng, openness, surfaces, obj_surface, door_of_surface) -> np.ndarray:

@@ -177,8 +177,8 @@ def _place_objects(rng, family, surfaces, boxes, cap, plan, hard=False):
     else:
         drawn = _draw_families(rng, n, family)
         mats, looks = np.full(n, -1), [None] * n
-        weights = np.array([max((s.rect[2] - s.rect[0]) * (s.rect[3] - s.rect[1]), 0) *
-                            (0.08 if s.piece == -2 else 1.0) for s in surfaces])
+        weights = np.array([max(s.area, 0) * (0.08 if s.piece == -2 else 1.0)
+                            for s in surfaces])
         weights = weights / weights.sum()
     placed, pos, yaw, surf_idx, kept = [], [], [], [], []
     aabbs = [aabb(c, h) for c, h in boxes]
@@ -263,9 +263,7 @@ def generate_scene(rng: np.random.Generator, family: str) -> Scene:
                       surf, openness)
         if hard:
             scene.room_kinds, scene.obj_material = kinds, mats
-            offsets = np.cumsum([0] + [len(p.openables) for p in pieces])
-            door_of = np.array([offsets[s.piece] + s.inside if s.inside >= 0 else -1
-                                for s in surfaces])
+            door_of = hd.doors_of_surfaces(pieces, surfaces)
             scene.openness = hd.open_wide_behind(rng, openness, surfaces, surf, door_of)
             (scene.clutter, scene.clutter_pos, scene.clutter_yaw,
              scene.clutter_material) = hd.place_clutter(rng, surfaces, aabbs, objects, mats,

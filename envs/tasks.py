@@ -207,7 +207,7 @@ class SceneTasks:
         surfaces = self.scene.surfaces
         k0 = self.obj_surface[i]
         z0 = surfaces[k0].z
-        area = np.array([max((s.rect[2] - s.rect[0]) * (s.rect[3] - s.rect[1]), 1e-3)
+        area = np.array([max(s.area, 1e-3)
                          for s in surfaces])
         dz = np.array([abs(s.z - z0) for s in surfaces])
         centres = np.array([(s.rect[:2] + s.rect[2:]) / 2 for s in surfaces])
