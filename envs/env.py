@@ -311,13 +311,15 @@ def _interact(cfg: EnvConfig, state: State, action, point, interact, xpos, xmat)
 
 
 def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True,
-         observe_now: bool = True) -> State:
+         observe_now: bool = True, move_offset=None) -> State:
     """Applies one action (int id, (3,) world point) to one room.
 
     `interactions` (static): False for a stage whose agent only navigates (the walkthrough,
     the unshuffle's retrace): PICKUP, DROP and OPEN_CLOSE then fail as they do outside the
     unshuffle stage, and the step's program has no visibility or drop ray casts.
-    `observe_now` (static): False returns the state unobserved (`obs` and `sim` None; see `reset`)."""
+    `observe_now` (static): False returns the state unobserved (`obs` and `sim` None; see `reset`).
+    `move_offset`: (2,) where a move lands relative to its lattice cell (`envs.sensors`'s
+    `move_noise`; the cell itself when that spot is blocked), or None: on the cell."""
     action = jnp.asarray(action, jnp.int32)
     point = jnp.asarray(point, jnp.float32)
     active = ~state.done
@@ -333,7 +335,11 @@ def step(cfg: EnvConfig, state: State, action, point, interactions: bool = True,
     ahead = state.xy + STEP * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
     ahead = jnp.round(ahead / STEP) * STEP
     move_ok = active & (action == A.MOVE_AHEAD) & ~_blocked(cfg, state, ahead, (xpos, xmat))
-    xy = jnp.where(move_ok, ahead, state.xy)
+    landing = ahead
+    if move_offset is not None:
+        landing = ahead + jnp.asarray(move_offset, jnp.float32)
+        landing = jnp.where(_blocked(cfg, state, landing, (xpos, xmat)), ahead, landing)
+    xy = jnp.where(move_ok, landing, state.xy)
     turn = jnp.where(action == A.ROTATE_LEFT, 1, jnp.where(action == A.ROTATE_RIGHT, -1, 0))
     heading = jnp.where(active, (state.heading + turn) % 4, state.heading)
     look = jnp.where(action == A.LOOK_UP, 1, jnp.where(action == A.LOOK_DOWN, -1, 0))

@@ -5,6 +5,7 @@ configuration here; nothing here reads an argparse Namespace."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
 import jax.numpy as jnp
@@ -33,7 +34,12 @@ PRESETS = {
 PARAM_RANGES = {"epsilon_d": (0.0, None, False), "change_threshold": (0.0, None, True),
                 "dbscan_eps": (0.0, None, False), "dbscan_min_samples": (1, None, True),
                 "min_weight": (None, None, True), "label_noise": (0.0, 1.0, True),
-                "match_weights": (0, len(EP.MATCH_MODES) - 1, True)}
+                "match_weights": (0, len(EP.MATCH_MODES) - 1, True),
+                # sensor noise (`envs.sensors`); a move must land nearer its cell than the next
+                "depth_noise": (0.0, None, True), "depth_dropout": (0.0, 1.0, True),
+                "rgb_noise": (0.0, 1.0, True), "exposure_change": (0.0, 2.0, True),
+                "pose_drift": (0.0, 0.1, True), "heading_drift": (0.0, 10.0, True),
+                "move_noise": (0.0, 0.1, True)}
 
 
 def parse_param_value(key: str, text: str, flag: str = "--set"):
@@ -51,7 +57,7 @@ def parse_param_value(key: str, text: str, flag: str = "--set"):
         raise UsageError(f"{flag} {key} needs {what}, got '{text}'.") from None
     lo, hi, inclusive = PARAM_RANGES[key]
     if (lo is not None and (v < lo or (v == lo and not inclusive))) or \
-            (hi is not None and v > hi) or (kind is float and v != v):
+            (hi is not None and v > hi) or (kind is float and not math.isfinite(v)):
         rng = f"{'>=' if inclusive else '>'} {lo}" if hi is None else f"between {lo} and {hi}"
         raise UsageError(f"{flag} {key} must be {rng}, got {text}.")
     return v

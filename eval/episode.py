@@ -32,10 +32,12 @@ from cavr_jax.registry import AGENTS as AGENT_REGISTRY
 from cavr_jax.registry import make_agent
 from envs import env as E
 from envs import metrics as mt
+from envs import sensors
 from envs import template as tp
 from envs import truth
 from envs.batching import per_room
 from envs.camera import CameraConfig, backproject
+from envs.navigation import LATTICE
 from envs.objects import FAMILIES as SHAPE_FAMILIES
 from envs.levels import LEVELS, template_family
 from envs.observe import KERNELS as RENDER_KERNELS
@@ -140,17 +142,56 @@ class Params(NamedTuple):
     min_weight: jax.Array
     label_noise: jax.Array  # category baseline: probability that a label is replaced at random
     match_weights: jax.Array  # index into cavr_jax.matching.MODES: uniform, visual, geometric, both
+    # sensor and actuation noise (`envs.sensors`; zero: the exact sensor)
+    depth_noise: jax.Array  # scale of the structured-light depth model (1: a Kinect v1)
+    depth_dropout: jax.Array  # probability that a grazing or edge pixel is missing
+    rgb_noise: jax.Array  # per-pixel colour noise, a fraction of 255
+    exposure_change: jax.Array  # log-gain spread between walkthrough and unshuffle
+    pose_drift: jax.Array  # m per step of the pose reading's random walk
+    heading_drift: jax.Array  # degrees per step of the heading reading's random walk
+    move_noise: jax.Array  # m: where a move lands off its lattice cell
 
     def agent(self) -> AG.AgentParams:
         return AG.AgentParams(**{k: getattr(self, k) for k in AG.AgentParams._fields})
 
+    def noise(self) -> sensors.SensorNoise:
+        return sensors.SensorNoise(*(getattr(self, k) for k in sensors.NOISE_NAMES))
+
 
 def default_params() -> Params:
-    return Params(label_noise=jnp.float32(0.0), **AG.default_params()._asdict())
+    return Params(label_noise=jnp.float32(0.0), **AG.default_params()._asdict(),
+                  **sensors.no_noise()._asdict())
 
 
 PARAM_NAMES = Params._fields
 INT_PARAMS = ("dbscan_min_samples", "match_weights")
+NOISE_PARAMS = sensors.NOISE_NAMES
+
+
+class NoiseKeys(NamedTuple):
+    """Per-stage keys of the noise draws (from the episode key and `sensors.NOISE_SALT`, so
+    every other draw of the episode is what it is without noise) and the unshuffle stage's
+    colour gain."""
+
+    walk: jax.Array
+    unshuffle: jax.Array
+    rearrange: jax.Array
+    gain: jax.Array  # (3,)
+
+
+def noise_keys(params: Params, key) -> NoiseKeys:
+    kw, ku, kr, kg = jax.random.split(jax.random.fold_in(key, sensors.NOISE_SALT), 4)
+    return NoiseKeys(kw, ku, kr, sensors.exposure(kg, params.noise()))
+
+
+def _sense(cfg: EpisodeConfig, params: Params, key, t, obs, gain, drift, active):
+    """(the agent's noisy observation, the drift after this step, the move's landing offset)
+    for step `t` of a stage."""
+    noise = params.noise()
+    k_obs, k_drift, k_move = jax.random.split(jax.random.fold_in(key, t), 3)
+    seen = sensors.observe(k_obs, obs, gain, drift, noise, cfg.env().camera, LATTICE)
+    drift = jnp.where(active, sensors.drift_step(k_drift, drift, noise), drift)
+    return seen, drift, sensors.move_offset(k_move, noise)
 
 
 def _walkthrough_truth(close, seen, obs, sim, cfg: EpisodeConfig):
@@ -225,32 +266,37 @@ def plan_inputs(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
                          _oracle_goals(cfg, task) if "truth" in needs else None)
 
 
-def _walkthrough(cfg: EpisodeConfig, agent, params: Params, task: E.Task, key, record: bool):
+def _walkthrough(cfg: EpisodeConfig, agent, params: Params, task: E.Task, key, record: bool,
+                 noise_key=None):
     """The walkthrough stage: (final env state, agent state, closest distance per object,
-    floor cells seen, per-step records (with `record`, static: frames and maps; else None))."""
+    floor cells seen, per-step records (with `record`, static: frames and maps; else None)).
+    The ground-truth diagnostics see the exact frames, the agent its noisy ones (`noise_key`:
+    the stage's noise key, default from `key`)."""
     ecfg = cfg.env()
     zero3 = jnp.zeros(3, jnp.float32)
     ap = params.agent()
     budget = task.fields["explore_budget"]
+    nk = noise_keys(params, key).walk if noise_key is None else noise_key
+    ones = jnp.ones(3, jnp.float32)
 
-    def body(carry, _):
-        ws, ag, close, floor = carry
+    def body(carry, t):
+        ws, ag, close, floor, drift = carry
         ws = E.observed(ecfg, ws)  # the one render of the body (reset and step leave it)
-        obs = ws.obs
-        close, floor = _walkthrough_truth(close, floor, obs, ws.sim, cfg)
+        close, floor = _walkthrough_truth(close, floor, ws.obs, ws.sim, cfg)
+        obs, drift, offset = _sense(cfg, params, nk, t, ws.obs, ones, drift, ~ws.done)
         ag, a, info = agent.walkthrough_step(ag, obs, ap, budget)
         rec = None
         if record:
             rec = {"depth": obs.depth, "rgb": obs.rgb, "pose": obs.pose, "action": a,
                    "done": ws.done, **info}
-        return (E.step(ecfg, ws, a, zero3, interactions=False, observe_now=False), ag, close,
-                floor), rec
+        return (E.step(ecfg, ws, a, zero3, interactions=False, observe_now=False,
+                       move_offset=offset), ag, close, floor, drift), rec
 
     init = (E.reset(ecfg, task, E.WALKTHROUGH, observe_now=False), agent.init(key),
             jnp.full(cfg.layout().cap.objects, jnp.inf),
-            jnp.zeros(task.fields["reachable"].shape, bool))
+            jnp.zeros(task.fields["reachable"].shape, bool), zero3)
     init = per_room(init, key)
-    (ws, ag, close, floor), rec = jax.lax.scan(body, init, None, length=cfg.walk_steps + 1)
+    (ws, ag, close, floor, _), rec = jax.lax.scan(body, init, jnp.arange(cfg.walk_steps + 1))
     return ws, ag, close, floor, rec
 
 
@@ -290,12 +336,15 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     zero3 = jnp.zeros(3, jnp.float32)
     lay = cfg.layout()
     key_walk, key_label = jax.random.split(key)
-    ws, ag, close, floor, walk_rec = _walkthrough(cfg, agent, params, task, key_walk, record)
+    nk = noise_keys(params, key)
+    ws, ag, close, floor, walk_rec = _walkthrough(cfg, agent, params, task, key_walk, record,
+                                                  nk.walk)
 
-    def unsh_body(carry, _):
-        us, ag = carry
+    def unsh_body(carry, t):
+        us, ag, drift = carry
         us = E.observed(ecfg, us)
-        obs = us.obs
+        obs, drift, offset = _sense(cfg, params, nk.unshuffle, t, us.obs, nk.gain, drift,
+                                    ~us.done)
         ag, a, info = agent.unshuffle_step(ag, obs, ap)
         aligned = info["aligned_frame"] >= 0
         rec = aligned
@@ -303,13 +352,14 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
             rec = {"aligned": aligned, "frame": info["aligned_frame"], "pose": obs.pose,
                    "rgb": obs.rgb, "moved_count": info["moved_count"],
                    "protruding_count": info["protruding_count"], "done": us.done}
-        return (E.step(ecfg, us, a, zero3, interactions=False, observe_now=False), ag), rec
+        return (E.step(ecfg, us, a, zero3, interactions=False, observe_now=False,
+                       move_offset=offset), ag, drift), rec
 
     us = E.reset(ecfg, task, E.UNSHUFFLE, observe_now=False)
     start_state = E.final_metric_states(ecfg, us)
     ag = agent.start_unshuffle(ag)
-    (us, ag), unsh_rec = jax.lax.scan(unsh_body, per_room((us, ag), key), None,
-                                      length=cfg.unshuffle_steps + 1)
+    (us, ag, drift), unsh_rec = jax.lax.scan(unsh_body, per_room((us, ag, zero3), key),
+                                             jnp.arange(cfg.unshuffle_steps + 1))
     aligned = unsh_rec["aligned"] if record else unsh_rec
     unshuffle_steps = us.steps
 
@@ -317,19 +367,21 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     nav_budget = task.fields["nav_budget"]  # per-object navigation budget of the task
     us = us.replace(done=jnp.bool_(False), steps=jnp.int32(0))
 
-    def rearr_body(carry, _):
-        us, ag = carry
+    def rearr_body(carry, t):
+        us, ag, drift = carry
         us = E.observed(ecfg, us)
-        ag, a, pt, info = agent.rearrange_step(ag, us.obs, nav_budget)
+        obs, drift, offset = _sense(cfg, params, nk.rearrange, t, us.obs, nk.gain, drift,
+                                    ~us.done)
+        ag, a, pt, info = agent.rearrange_step(ag, obs, nav_budget)
         rec = None
         if record:
-            rec = {"pose": us.obs.pose, "rgb": us.obs.rgb, "action": a, "point": pt,
+            rec = {"pose": obs.pose, "rgb": obs.rgb, "action": a, "point": pt,
                    "held": us.held,
                    "done": us.done, **info}
-        return (E.step(ecfg, us, a, pt, observe_now=False), ag), rec
+        return (E.step(ecfg, us, a, pt, observe_now=False, move_offset=offset), ag, drift), rec
 
-    (us, ag), rearr_rec = jax.lax.scan(rearr_body, per_room((us, ag), key), None,
-                                       length=cfg.rearrange_steps)
+    (us, ag, _), rearr_rec = jax.lax.scan(rearr_body, per_room((us, ag, drift), key),
+                                          jnp.arange(cfg.rearrange_steps))
     rearrange_steps = us.steps
     us = E.settle_state(ecfg, us, cfg.settle_steps)
 
@@ -405,16 +457,24 @@ def with_param(params: Params, name: str, value) -> Params:
     return Params(**p)
 
 
-@functools.lru_cache(maxsize=None)
-def sweep_program(cfg: EpisodeConfig, param: str):
-    """One program over values x rooms: vmaps `run_episode` over one traced parameter too.
-
-    (values, params, tasks, encoder_params, keys) -> dict of (V, B) arrays."""
+def sweep_points(params: Params, param: str, values) -> Params:
+    """`params` at each of `values` of `param`: a Params whose every field has a leading axis
+    of len(values) (the input of `sweep_program`)."""
     if param not in PARAM_NAMES:
         raise ValueError(f"unknown parameter {param!r}; allowed: {', '.join(PARAM_NAMES)}")
+    v = len(values)
+    p = {k: jnp.broadcast_to(jnp.asarray(x), (v,) + jnp.shape(x)) for k, x in
+         params._asdict().items()}
+    p[param] = jnp.asarray(values).astype(jnp.asarray(getattr(params, param)).dtype)
+    return Params(**p)
 
-    def one(value, params, task, enc, key):
-        return run_episode(cfg, with_param(params, param, value), task, enc, key)
 
-    inner = jax.vmap(one, in_axes=(None, None, 0, None, 0))
-    return jax.jit(jax.vmap(inner, in_axes=(0, None, None, None, None)))
+@functools.lru_cache(maxsize=None)
+def sweep_program(cfg: EpisodeConfig):
+    """One program over parameter points x rooms: vmaps `run_episode` over a Params with a
+    leading axis (`sweep_points`) too. Every parameter is traced, so a sweep of any of them
+    with the same number of values is the same compiled program.
+
+    (points, tasks, encoder_params, keys) -> dict of (V, B) arrays."""
+    inner = jax.vmap(functools.partial(run_episode, cfg), in_axes=(None, 0, None, 0))
+    return jax.jit(jax.vmap(inner, in_axes=(0, None, None, None)))

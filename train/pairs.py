@@ -12,11 +12,20 @@ agent resamples entities) over up to ``fps_candidates`` randomly chosen hits; th
 noise (sigma 5 mm per coordinate) is added and 20% of the valid points are deleted (marked
 invalid). Points are in world coordinates (metres).
 
+The hard level's views (``VIEW_LEVELS["hard"]``) are the rooms of ``cavr generate --level
+hard``: objects on shelves, inside cupboards and among clutter are seen in part, so with
+probability ``occlusion_p`` a view loses a band of its image to an occluder (the hits beyond
+a random line across the image, a uniform share up to ``occlusion_max`` of them, are dropped
+before sampling: a shelf edge, a door or a book in front).
+
 A *pair* is two views with independent cameras, rotations, noise and deletions: of the same
 instance (label 1) or of two different instances (label 0), half of the negatives being
 instances of the same family that differ only in their size/shape parameters. Pair ``k``
 is positive when ``k % 2 == 0``, a same-family negative when ``k % 4 == 1`` and a
-different-family negative when ``k % 4 == 3``.
+different-family negative when ``k % 4 == 3``. The share of same-family negatives is
+``lookalike_share`` (0.5; the hard level's 0.75 makes three negatives in four look-alikes, the
+hard rooms' instances of one family in one material: negative ``j = k // 2`` is same-family
+when ``ceil((j + 1) s) > ceil(j s)``, which is the ``k % 4`` pattern at ``s = 0.5``).
 
 Each split draws its own instance pool (family ``i % NUM_FAMILIES`` for pool index ``i``)
 from its own seed, so train and test instances are disjoint. Everything is seeded: a view's
@@ -45,7 +54,7 @@ from envs.render import BOX, CAPSULE, SPHERE, GeomTable, raycast
 
 SPLITS = ("train", "test")
 GEOM_TYPES = (BOX, BOX, SPHERE, CAPSULE)  # the part slots of envs.objects, in order
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 TEST_FRACTION = 1.0 / 11.0  # 77,000 pairs -> 70,000 train + 7,000 test
 
 
@@ -63,6 +72,9 @@ class ViewConfig:
       noise_sigma: Gaussian noise per coordinate, metres.
       delete_fraction: share of the valid points marked invalid.
       chunk: views per compiled batch (the last one is padded); one compilation per config.
+      lookalike_share: share of the negatives that are same-family (look-alike) pairs.
+      occlusion_p: chance that a view is cut by an occluder.
+      occlusion_max: the largest share of a cut view's hits the occluder hides.
     """
 
     num_points: int = 256
@@ -74,6 +86,20 @@ class ViewConfig:
     noise_sigma: float = 0.005
     delete_fraction: float = 0.2
     chunk: int = 512
+    lookalike_share: float = 0.5
+    occlusion_p: float = 0.0
+    occlusion_max: float = 0.4
+
+
+VIEW_LEVELS = {"standard": ViewConfig(),
+               "hard": ViewConfig(lookalike_share=0.75, occlusion_p=0.5)}
+
+
+def level_views(level: str, num_points: int) -> ViewConfig:
+    """The views of a generator level (``VIEW_LEVELS``) with ``num_points`` points."""
+    if level not in VIEW_LEVELS:
+        raise ValueError(f"level '{level}' is not one of {', '.join(VIEW_LEVELS)}")
+    return dataclasses.replace(VIEW_LEVELS[level], num_points=num_points)
 
 
 @dataclasses.dataclass
@@ -143,8 +169,16 @@ def make_pool(n_instances: int, seed: int, split: int) -> InstancePool:
     )
 
 
-def _partners(rng: np.random.Generator, n_pairs: int, n_pool: int) -> tuple[np.ndarray, ...]:
-    """Pair labels and instance indices following the k % 4 pattern of the module doc."""
+def same_family_negative(n_pairs: int, share: float) -> np.ndarray:
+    """(P,) bool: pair k is a same-family negative (the pattern of the module doc)."""
+    k = np.arange(n_pairs)
+    j = k // 2
+    return (k % 2 == 1) & (np.ceil((j + 1) * share) > np.ceil(j * share))
+
+
+def _partners(rng: np.random.Generator, n_pairs: int, n_pool: int,
+              share: float = 0.5) -> tuple[np.ndarray, ...]:
+    """Pair labels and instance indices following the pattern of the module doc."""
     k = np.arange(n_pairs)
     label = (k % 2 == 0).astype(np.int32)
     a = rng.integers(0, n_pool, n_pairs)
@@ -153,7 +187,8 @@ def _partners(rng: np.random.Generator, n_pairs: int, n_pool: int) -> tuple[np.n
     other = a + rng.integers(1, NUM_FAMILIES, n_pairs) + NUM_FAMILIES * rng.integers(
         0, per_family, n_pairs
     )
-    b = np.where(label == 1, a, np.where(k % 4 == 1, same, other % n_pool))
+    b = np.where(label == 1, a, np.where(same_family_negative(n_pairs, share), same,
+                                         other % n_pool))
     return label, a.astype(np.int32), b.astype(np.int32)
 
 
@@ -197,6 +232,9 @@ def render_view(key, size, pos, rot, active, radius, cfg: ViewConfig):
                       jnp.zeros((4, 4), jnp.float32), active)
     t, _ = raycast(xpos, xmat, table, origin, dirs)
     hit = jnp.isfinite(t)
+    if cfg.occlusion_p > 0.0:
+        hit = hit & ~occluder_mask(jax.random.fold_in(key, 1), hit, uu.reshape(-1),
+                                   vv.reshape(-1), cfg)
     cloud = origin + jnp.where(hit, t, 0.0)[:, None] * dirs
     # Farthest point sampling over a random subset of the hits (FPS over every ray costs
     # about 3x more and gives nearly the same spread).
@@ -210,6 +248,20 @@ def render_view(key, size, pos, rot, active, radius, cfg: ViewConfig):
     rank = jnp.argsort(jnp.argsort(score))
     n_delete = jnp.floor(cfg.delete_fraction * jnp.sum(valid)).astype(jnp.int32)
     return points.astype(jnp.float32), valid & (rank >= n_delete)
+
+
+def occluder_mask(key, hit, uu, vv, cfg: ViewConfig):
+    """(R,) bool: the rays an occluder hides, with probability ``cfg.occlusion_p``: the hits
+    beyond a random line across the image, a uniform share up to ``cfg.occlusion_max`` of
+    the view's hits."""
+    k_on, k_dir, k_share = jax.random.split(key, 3)
+    angle = jax.random.uniform(k_dir, (), maxval=2 * jnp.pi)
+    proj = jnp.where(hit, uu * jnp.cos(angle) + vv * jnp.sin(angle), -jnp.inf)
+    rank = jnp.argsort(jnp.argsort(proj))  # the misses rank lowest
+    n_cut = jnp.floor(jax.random.uniform(k_share, (), maxval=cfg.occlusion_max)
+                      * jnp.sum(hit)).astype(jnp.int32)
+    on = jax.random.uniform(k_on, ()) < cfg.occlusion_p
+    return on & hit & (rank >= hit.shape[0] - n_cut)
 
 
 @functools.partial(jax.jit, static_argnums=(2,))
@@ -253,7 +305,8 @@ def make_split(split: str, n_pairs: int, seed: int, cfg: ViewConfig = ViewConfig
     sid = SPLITS.index(split)
     n_pool = NUM_FAMILIES * max(2, math.ceil(n_pairs / NUM_FAMILIES))
     pool = make_pool(n_pool, seed, sid)
-    label, a, b = _partners(np.random.default_rng([seed, sid, 7]), n_pairs, n_pool)
+    label, a, b = _partners(np.random.default_rng([seed, sid, 7]), n_pairs, n_pool,
+                            cfg.lookalike_share)
     inst = np.stack([a, b], axis=1).reshape(-1)  # view 2k is side a of pair k, 2k+1 side b
     points, valid = render_views(pool, inst, seed, sid, cfg, progress=progress)
     points, valid = points.reshape(n_pairs, 2, -1, 3), valid.reshape(n_pairs, 2, -1)
@@ -267,7 +320,8 @@ _POOL_FIELDS = tuple(f.name for f in dataclasses.fields(InstancePool))
 def _meta(pairs: int, seed: int, cfg: ViewConfig) -> np.ndarray:
     row = [FORMAT_VERSION, pairs, seed, cfg.num_points, cfg.grid, *cfg.dist_range,
            *cfg.elev_range_deg, cfg.fov_margin, cfg.fps_candidates, cfg.noise_sigma,
-           cfg.delete_fraction, cfg.chunk]
+           cfg.delete_fraction, cfg.chunk, cfg.lookalike_share, cfg.occlusion_p,
+           cfg.occlusion_max]
     return np.array(row, np.float64)
 
 

@@ -38,7 +38,7 @@ from cavr_jax.encoder_io import ENCODER_SUBDIR, save_encoder
 from cavr_jax.pointnet2 import EncoderConfig, PointNet2Encoder, encode_batch, init_encoder
 from eval.errors import UsageError
 from train.metrics import accuracy_at, best_threshold, roc_auc
-from train.pairs import PairSplit, ViewConfig, load_or_make_pairs, split_sizes
+from train.pairs import PairSplit, ViewConfig, level_views, load_or_make_pairs, split_sizes
 from train.run_files import (
     HISTORY_KEYS,
     RunError,
@@ -164,7 +164,8 @@ def train_and_evaluate(out_dir, pairs: int = 77000, epochs: int = DEFAULT_EPOCHS
                        seed: int = 0, batch_size: int = DEFAULT_BATCH,
                        config: EncoderConfig = DEFAULT_CONFIG, progress: bool = True, *,
                        views: ViewConfig | None = None, margin: float = MARGIN,
-                       eval_every: int = 1, max_epochs_this_call: int | None = None) -> dict:
+                       eval_every: int = 1, max_epochs_this_call: int | None = None,
+                       level: str = "standard") -> dict:
     """Trains (or resumes) the run in ``out_dir`` and returns its metrics.
 
     Args:
@@ -176,18 +177,21 @@ def train_and_evaluate(out_dir, pairs: int = 77000, epochs: int = DEFAULT_EPOCHS
       batch_size: pairs per step.
       config: the network.
       progress: show tqdm progress bars.
-      views: how views are rendered (default ``ViewConfig(num_points=config.num_points)``).
+      views: how views are rendered (default: the views of ``level``,
+        ``train.pairs.level_views``).
       margin: negative margin of the loss.
       eval_every: evaluate the test pairs every this many epochs (and after the last).
       max_epochs_this_call: stop after this many epochs in this call (time-sliced jobs);
         call again to go on.
+      level: the generator level whose views and negatives the pairs follow ("standard" or
+        "hard": occluded views, three negatives in four look-alikes).
 
     Returns:
       the metrics dict written to ``metrics.json`` ("complete" tells whether ``epochs`` was
       reached).
     """
     out_dir = Path(out_dir)
-    views = views or ViewConfig(num_points=config.num_points)
+    views = views or level_views(level, config.num_points)
     if views.num_points != config.num_points:
         raise RunError(f"views.num_points {views.num_points} must equal the encoder's "
                        f"num_points {config.num_points}.")
@@ -323,7 +327,7 @@ def run(args) -> int:
             raise UsageError(f"--encoder-config {args.encoder_config} is not a readable "
                              f"EncoderConfig JSON ({type(err).__name__}).") from None
     metrics = train_and_evaluate(out, args.pairs, args.epochs, args.seed, args.batch_size,
-                                 config, progress=not args.quiet)
+                                 config, progress=not args.quiet, level=args.level)
     print(f"test pairs {metrics['test_pairs']}: accuracy {metrics.get('test_accuracy', 0):.4f}"
           f" (best threshold), ROC AUC {metrics.get('test_auc', 0):.4f}; wrote {out}")
     return 0

@@ -1,6 +1,6 @@
 """`cavr bench episode` and `cavr bench sweep`: the compiled episode program, end to end.
 
-    cavr bench episode [--episodes N] [--batch B] [--devices 1,2,4,8] [--preset quick|full]
+    cavr bench episode [--episodes N] [--batch B] [--devices 1,2,4,8] [--preset quick|full|paper] [--level standard|hard]
                        [--set k=v ...] [--reps R] [--json F]
     cavr bench sweep --param epsilon_d --values 0.5,1,1.5 [--episodes N] [--batch B] ...
 
@@ -27,7 +27,6 @@ import statistics
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from eval.scale import sharding
@@ -72,7 +71,7 @@ def setup(a):
         raise UsageError(f"Unknown agent '{a.agent}' for the benchmark; known: "
                          f"{', '.join(EP.AGENTS)}.")
     params_over, static_over = C.parse_sets(a.set)
-    cfg = C.episode_config(a.agent, "roomr", a.preset, static_over)
+    cfg = C.episode_config(a.agent, "roomr", a.preset, static_over, a.level)
     enc = None
     if C.needs_encoder(a.agent):
         from cavr_jax.encoder_io import EncoderCheckpointError
@@ -83,7 +82,7 @@ def setup(a):
     if enc is None:
         cfg = dataclasses.replace(cfg, use_encoder=False)
     try:
-        arrays, _ = get_dataset("roomr", a.split, a.episodes, a.seed, a.data)
+        arrays, _ = get_dataset("roomr", a.split, a.episodes, a.seed, a.data, a.level)
     except DatasetError as err:
         raise UsageError(str(err)) from None
     cfg = cfg.for_dataset(arrays)
@@ -148,7 +147,8 @@ def _compile_and_time(prog, inputs_of, host, reps: int):
 
 
 def _partitioned(program, mesh, partition: str, sweep: bool):
-    return sharding.per_device(program, mesh, sweep) if partition == "shard_map" else program
+    return sharding.per_device(program, mesh, packed=sweep) if partition == "shard_map" \
+        else program
 
 
 def _record(a, what: str, cfg, params_over) -> dict:
@@ -156,7 +156,7 @@ def _record(a, what: str, cfg, params_over) -> dict:
     return {"bench": what, "device": f"{dev.platform}:{dev.device_kind}",
             "local_devices": jax.local_device_count(), "jax": jax.__version__,
             "episodes": a.episodes, "batch": a.batch, "resolution": cfg.resolution,
-            "reps": a.reps, "agent": a.agent, "preset": a.preset, "split": a.split,
+            "reps": a.reps, "agent": a.agent, "preset": a.preset, "level": a.level, "split": a.split,
             "seed": a.seed, "partition": a.partition, "params": params_over,
             "config": dataclasses.asdict(cfg),
             "targets": TARGETS, "runs": {}}
@@ -211,16 +211,16 @@ def bench_sweep(a) -> dict:
     cfg, params, params_over, enc, host = setup(a)
     rec = _record(a, "sweep", cfg, params_over)
     rec.update(param=a.param, values=values, shard=a.shard)
-    vals = jnp.asarray(values, jnp.asarray(getattr(params, a.param)).dtype)
+    points = EP.sweep_points(params, a.param, values)
     if a.partition == "shard_map" and a.shard == "values":
         raise UsageError("--partition shard_map splits the rooms; use it with --shard rooms.")
     seen, v = set(), len(values)
     for n in counts:
         mesh = sharding.rooms_mesh(n)
         place = sharding.sweep_placer(mesh, shard_values=a.shard == "values")
-        prog = _partitioned(EP.sweep_program(cfg, a.param), mesh, a.partition, sweep=True)
+        prog = _partitioned(EP.sweep_program(cfg), mesh, a.partition, sweep=True)
         ref_prog = _partitioned(EP.episode_program(cfg), mesh, a.partition, sweep=False)
-        inputs_of = lambda b, place=place: place((vals, params, b[1], enc, b[2]))  # noqa: E731
+        inputs_of = lambda b, place=place: place((points, b[1], enc, b[2]))  # noqa: E731
         compiled, compile_s, times, med = _compile_and_time(prog, inputs_of, host, a.reps)
         fresh = [d for d in mesh.devices.flat if d.id not in seen]
         seen |= {d.id for d in mesh.devices.flat}

@@ -110,6 +110,8 @@ def _program_options(p) -> None:
     p.add_argument("--batch", type=positive_int("--batch"), default=32,
                    help="rooms per program call (32)")
     p.add_argument("--preset", default="quick", choices=("quick", "full", "paper"))
+    p.add_argument("--level", default="standard", choices=("standard", "hard"),
+                   help="the generator's level (default standard)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--agent", default="cavr", help=agent_help())
     p.add_argument("--split", default="test")

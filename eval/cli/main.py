@@ -46,8 +46,10 @@ def _add_eval_args(e, out_default, agent=True):
                    "(RoomR's 224x224 frames and budgets; a GPU's work)")
     e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="agent parameter (epsilon_d, change_threshold, dbscan_eps, "
-                   "dbscan_min_samples, min_weight, label_noise, match_weights) or episode "
-                   "setting (e.g. resolution=32)")
+                   "dbscan_min_samples, min_weight, label_noise, match_weights), sensor noise "
+                   "(depth_noise, depth_dropout, rgb_noise, exposure_change, pose_drift, "
+                   "heading_drift, move_noise; envs.sensors) or episode setting (e.g. "
+                   "resolution=32)")
     e.add_argument("--encoder", default=None, help="encoder checkpoint (run folder or "
                    "checkpoint folder from train-encoder; default: the shipped one)")
     e.add_argument("--out", default=out_default, help="run folder (default %(default)s)")
@@ -97,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("sweep", help="one traced agent parameter over several values, as one "
                        "vectorised program (sweep.csv, sweep.png)")
     w.add_argument("--param", required=True, help="epsilon_d, change_threshold, dbscan_eps, "
-                   "dbscan_min_samples, min_weight, label_noise or match_weights")
+                   "dbscan_min_samples, min_weight, label_noise, match_weights or a sensor "
+                   "noise (depth_noise, depth_dropout, rgb_noise, exposure_change, pose_drift, "
+                   "heading_drift, move_noise)")
     w.add_argument("--values", required=True, help="comma-separated values, e.g. 1,1.5,2,3")
     _add_eval_args(w, "runs/sweep")
     _leaf(w, "eval.jobs.sweep:run")
@@ -162,6 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"pairs per step (default {ENCODER_BATCH})")
     t.add_argument("--encoder-config", default=None,
                    help="JSON of an EncoderConfig (default: the default network)")
+    t.add_argument("--level", default="standard", choices=("standard", "hard"),
+                   help="the generator level the pairs follow: hard = partly occluded views, "
+                   "three negatives in four look-alikes (default standard)")
     t.add_argument("--quiet", action="store_true", help="no progress bars")
     _leaf(t, "train.train_encoder:run")
 

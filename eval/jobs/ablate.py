@@ -14,7 +14,6 @@ import functools
 import os
 
 import jax
-import jax.numpy as jnp
 
 from eval import episode as EP
 from eval import results as R
@@ -53,7 +52,7 @@ def run(args) -> int:
     args.agent = "cavr"
     cfg, params, arrays, n, enc_cfg, enc_params, mesh = EV.prepare(
         args, "ablate", extra={"exploration": list(EXPLORATION), "matching": EP.MATCH_MODES})
-    pv = (jnp.asarray(WEIGHTS, jnp.int32), params)
+    pv = EP.sweep_points(params, "match_weights", list(WEIGHTS))
     part_dir = os.path.join(args.out, "partial")
     timings = {}
     for agent in EXPLORATION:
@@ -63,7 +62,7 @@ def run(args) -> int:
         def tagged(rows, out, agent=agent, rows_fn=rows_fn):
             return [dict(r, exploration=agent) for r in rows_fn(rows, out)]
 
-        prog = SW.packed_sweep_program(acfg, "match_weights", mesh)
+        prog = SW.packed_sweep_program(acfg, mesh)
         timings[agent] = run_batches(prog, pv, arrays, n, args.batch, args.seed, enc_params,
                                      part_dir, tagged, desc=f"ablate {EXPLORATION[agent]}",
                                      name=agent, place=sharding.placer(mesh))

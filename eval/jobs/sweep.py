@@ -1,7 +1,9 @@
 """`cavr sweep`: one traced agent parameter over several values, as one vectorised program.
 
 The episode program is vmapped over the values and over the rooms of a batch
-(`eval.episode.sweep_program`), so a sweep of V values costs one compile, not V runs. Writes
+(`eval.episode.sweep_program`), so a sweep of V values costs one compile, not V runs, and
+a sweep of another parameter with as many values is the same program (every parameter is
+traced: the compile cache serves it). Writes
 `sweep_episodes.csv` (one row per value and episode), `sweep.csv` (per value: means with 68% and
 95% confidence intervals), `metrics.json` and `sweep.png` (each metric against the value with a
 68% band, like Fig. 4 of the CAVR paper). Resumable like `cavr eval`.
@@ -14,7 +16,6 @@ import io
 import os
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from eval import episode as EP
@@ -50,13 +51,11 @@ def value_label(param: str, v) -> str:
 
 
 @functools.lru_cache(maxsize=None)
-def packed_sweep_program(cfg: EP.EpisodeConfig, param: str, mesh=None):
-    """The sweep program with the episode program's signature: ((values, params), tasks, enc,
-    keys) -> dict of (V, B). On a `mesh` of several devices each device runs its own rooms
-    for every value (`sharding.per_device`: no collectives)."""
-    prog = EP.sweep_program(cfg, param)
-    packed = jax.jit(lambda pv, tasks, enc, keys: prog(pv[0], pv[1], tasks, enc, keys))
-    return sharding.on_mesh(packed, mesh, packed=True)
+def packed_sweep_program(cfg: EP.EpisodeConfig, mesh=None):
+    """The sweep program (the episode program's signature: (points, tasks, enc, keys) ->
+    dict of (V, B), `EP.sweep_points`). On a `mesh` of several devices each device runs its
+    own rooms for every value (`sharding.per_device`: no collectives)."""
+    return sharding.on_mesh(EP.sweep_program(cfg), mesh, packed=True)
 
 
 def sweep_rows(arrays, param, values, rows, out) -> list[dict]:
@@ -123,10 +122,9 @@ def run(args) -> int:
                          "--values only.")
     cfg, params, arrays, n, enc_cfg, enc_params, mesh = EV.prepare(
         args, "sweep", extra={"param": args.param, "values": values})
-    dtype = jnp.asarray(getattr(params, args.param)).dtype
-    pv = (jnp.asarray(values, dtype), params)
+    pv = EP.sweep_points(params, args.param, values)
     part_dir = os.path.join(args.out, "partial")
-    timing = run_batches(packed_sweep_program(cfg, args.param, mesh), pv, arrays, n,
+    timing = run_batches(packed_sweep_program(cfg, mesh), pv, arrays, n,
                          args.batch, args.seed, enc_params, part_dir,
                          functools.partial(sweep_rows, arrays, args.param, values),
                          desc=f"sweep {args.param} x{len(values)}", place=sharding.placer(mesh))

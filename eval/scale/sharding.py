@@ -72,11 +72,12 @@ def placer(mesh: Mesh, rooms_axis_of_params: bool = False):
 
 
 def sweep_placer(mesh: Mesh, shard_values: bool = False):
-    """place((values, params, tasks, encoder_params, keys)) -> the same, on `mesh`, for
-    `episode.sweep_program` (values vmapped outside, rooms inside).
+    """place((points, tasks, encoder_params, keys)) -> the same, on `mesh`, for
+    `episode.sweep_program` (parameter points, `episode.sweep_points`, vmapped outside, rooms
+    inside).
 
-    By default the rooms (tasks and keys, leading axis) are split over the mesh and the values
-    replicated; with `shard_values` the values are split and the rooms replicated (then the
+    By default the rooms (tasks and keys, leading axis) are split over the mesh and the points
+    replicated; with `shard_values` the points are split and the rooms replicated (then the
     number of values must be a multiple of the devices). Outputs are (V, B) either way."""
     rep = NamedSharding(mesh, P())
     split = NamedSharding(mesh, P(AXIS))
@@ -87,13 +88,13 @@ def sweep_placer(mesh: Mesh, shard_values: bool = False):
         n, put_room, put_val = None, split, rep
 
     def place(inputs):
-        values, params, tasks, enc, keys = inputs
-        if n is not None and len(values) % n:
-            raise UsageError(f"{len(values)} sweep values cannot be split over {n} devices; "
+        points, tasks, enc, keys = inputs
+        v = len(jax.tree.leaves(points)[0])
+        if n is not None and v % n:
+            raise UsageError(f"{v} sweep values cannot be split over {n} devices; "
                              "give a multiple of the device count or shard the rooms.")
         put = lambda s: (lambda t: jax.device_put(t, s))  # noqa: E731
-        return (jax.device_put(values, put_val), jax.tree.map(put(rep), params),
-                jax.tree.map(put(put_room), tasks),
+        return (jax.tree.map(put(put_val), points), jax.tree.map(put(put_room), tasks),
                 None if enc is None else jax.tree.map(put(rep), enc),
                 jax.device_put(keys, put_room))
 
@@ -127,12 +128,9 @@ class _PerDevice:
     """`jit(shard_map(program))` that first traces `program` once without a mesh (see
     `per_device`); has the jitted function's `__call__` and `lower`."""
 
-    def __init__(self, program, mesh: Mesh, sweep: bool, packed: bool = False):
-        if sweep:
-            in_specs, out_specs = (P(), P(), P(AXIS), P(), P(AXIS)), P(None, AXIS)
-        else:
-            in_specs = (P(), P(AXIS), P(), P(AXIS))
-            out_specs = P(None, AXIS) if packed else P(AXIS)
+    def __init__(self, program, mesh: Mesh, packed: bool = False):
+        in_specs = (P(), P(AXIS), P(), P(AXIS))
+        out_specs = P(None, AXIS) if packed else P(AXIS)
         self.program, self.mesh, self.warm = program, mesh, False
         self.fn = jax.jit(jax.shard_map(program, mesh=mesh, in_specs=in_specs,
                                         out_specs=out_specs, check_vma=False))
@@ -156,7 +154,7 @@ class _PerDevice:
         return self.fn(*args)
 
 
-def per_device(program, mesh: Mesh, sweep: bool = False, packed: bool = False) -> _PerDevice:
+def per_device(program, mesh: Mesh, packed: bool = False) -> _PerDevice:
     """The program run independently on each device of `mesh` (`jax.shard_map`): each device
     vmaps over its own rooms, and nothing is communicated.
 
@@ -166,11 +164,10 @@ def per_device(program, mesh: Mesh, sweep: bool = False, packed: bool = False) -
     all-gathers around `top_k` (MJX collision, the encoder's sampling), where each device then
     works on every room. Here each device's loops stop with its own rooms and `top_k` stays
     local; per room the arithmetic is the same (bitwise equal results on the CPU). `program`
-    is `episode_program(cfg)` (or any function of its signature); with `sweep`,
-    `sweep_program(cfg, param)`; with `packed`, `sweep.packed_sweep_program(cfg, param)`
-    (the episode program's signature, outputs (V, B)). Inputs placed with `placer` /
+    is `episode_program(cfg)` (or any function of its signature); with `packed`,
+    `sweep_program(cfg)` (the same signature, outputs (V, B)). Inputs placed with `placer` /
     `sweep_placer(mesh)` (rooms split), outputs sharded along the rooms axis."""
-    return _PerDevice(program, mesh, sweep, packed)
+    return _PerDevice(program, mesh, packed)
 
 
 def on_mesh(program, mesh: Mesh | None, packed: bool = False):
