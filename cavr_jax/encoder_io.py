@@ -10,18 +10,24 @@ The training step is kept in the orbax checkpoint's custom metadata (``{"step": 
 ``load_encoder`` takes such a directory or a run folder holding one at ``<run>/encoder/``.
 Every failure to load is an ``EncoderCheckpointError`` with one sentence naming the path;
 nothing is unpickled.
+
+The same folder layout serves every network shipped with a JSON config: a
+``CheckpointFormat`` names its files, its config type, its abstract parameter tree and its
+error class, and ``save_checkpoint`` / ``load_checkpoint`` do the work
+(``cavr_jax.visual_encoder`` keeps its CNN this way).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -34,11 +40,15 @@ from cavr_jax.pointnet2 import EncoderConfig, Params, abstract_params, init_enco
 __all__ = [
     "CHECKPOINT_DIR",
     "CONFIG_FILE",
+    "ENCODER_FORMAT",
+    "CheckpointFormat",
     "ENCODER_SUBDIR",
     "METRICS_FILE",
     "EncoderCheckpointError",
     "init_encoder",
+    "load_checkpoint",
     "load_encoder",
+    "save_checkpoint",
     "save_encoder",
 ]
 
@@ -50,6 +60,24 @@ ENCODER_SUBDIR = "encoder"
 
 class EncoderCheckpointError(ValueError):
     """An encoder checkpoint is missing, incomplete, corrupted or does not fit its config."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointFormat:
+    """One kind of network folder: what it is called in messages, its JSON file names, its
+    config type (``to_dict`` / ``from_dict``), ``abstract(config)`` (the parameter tree's
+    shapes and dtypes) and the error class of a failed load or save."""
+
+    what: str
+    config_file: str
+    metrics_file: str
+    config_type: type
+    abstract: Callable[[Any], Any]
+    error: type = EncoderCheckpointError
+
+
+ENCODER_FORMAT = CheckpointFormat("encoder", CONFIG_FILE, METRICS_FILE, EncoderConfig,
+                                  abstract_params, EncoderCheckpointError)
 
 
 def save_encoder(
@@ -74,9 +102,15 @@ def save_encoder(
     Returns:
       The directory as an absolute Path.
     """
+    return save_checkpoint(ENCODER_FORMAT, directory, params, config, metrics, step)
+
+
+def save_checkpoint(fmt: CheckpointFormat, directory: str | os.PathLike, params, config,
+                    metrics: dict | None = None, step: int = 0) -> Path:
+    """``save_encoder`` for a network of format ``fmt``."""
     directory = Path(directory).absolute()
     directory.mkdir(parents=True, exist_ok=True)
-    _check_params(directory, params, config)
+    _check_params(fmt, directory, params, config)
     staging = Path(tempfile.mkdtemp(dir=directory, prefix=".checkpoint-tmp-"))
     try:
         with ocp.StandardCheckpointer() as checkpointer:
@@ -89,9 +123,9 @@ def save_encoder(
         os.replace(staging / CHECKPOINT_DIR, final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    write_json_atomic(directory / CONFIG_FILE, config.to_dict())
+    write_json_atomic(directory / fmt.config_file, config.to_dict())
     if metrics is not None:
-        write_json_atomic(directory / METRICS_FILE, metrics)
+        write_json_atomic(directory / fmt.metrics_file, metrics)
     return directory
 
 
@@ -107,37 +141,39 @@ def _quiet_orbax():
         logger.setLevel(level)
 
 
-def _resolve(path: Path) -> Path:
-    """The encoder directory for ``path``: ``path`` itself or ``path/encoder``."""
+def _resolve(fmt: CheckpointFormat, path: Path) -> Path:
+    """The network's directory for ``path``: ``path`` itself or ``path/encoder``."""
+    err, what, config = fmt.error, fmt.what, fmt.config_file
     if not path.exists():
-        raise EncoderCheckpointError(f"No encoder checkpoint at {path}: the path does not exist.")
+        raise err(f"No {what} checkpoint at {path}: the path does not exist.")
     if not path.is_dir():
-        raise EncoderCheckpointError(f"No encoder checkpoint at {path}: it is not a folder.")
-    if (path / CONFIG_FILE).exists() or (path / CHECKPOINT_DIR).exists():
+        raise err(f"No {what} checkpoint at {path}: it is not a folder.")
+    if (path / config).exists() or (path / CHECKPOINT_DIR).exists():
         return path
-    if (path / ENCODER_SUBDIR / CONFIG_FILE).exists():
+    if (path / ENCODER_SUBDIR / config).exists():
         return path / ENCODER_SUBDIR
-    raise EncoderCheckpointError(
-        f"No encoder checkpoint at {path}: neither it nor {path / ENCODER_SUBDIR} "
-        f"holds {CONFIG_FILE}."
-    )
+    raise err(f"No {what} checkpoint at {path}: neither it nor {path / ENCODER_SUBDIR} "
+              f"holds {config}.")
 
 
-def _read_config(directory: Path) -> EncoderConfig:
-    config_path = directory / CONFIG_FILE
+def _read_config(fmt: CheckpointFormat, directory: Path):
+    config_path = directory / fmt.config_file
     if not config_path.is_file():
-        raise EncoderCheckpointError(f"The encoder folder {directory} has no {CONFIG_FILE}.")
+        raise fmt.error(f"The {fmt.what} folder {directory} has no {fmt.config_file}.")
     try:
         data = json.loads(config_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise EncoderCheckpointError(
-            f"The encoder config {config_path} is not readable JSON ({_brief(err)})."
+        raise fmt.error(
+            f"The {fmt.what} config {config_path} is not readable JSON ({_brief(err)})."
         ) from None
+    name = fmt.config_type.__name__
+    article = "an" if name[0] in "AEIOU" else "a"
     try:
-        return EncoderConfig.from_dict(data)
-    except (TypeError, ValueError) as err:
-        raise EncoderCheckpointError(
-            f"The encoder config {config_path} does not describe an EncoderConfig ({_brief(err)})."
+        return fmt.config_type.from_dict(data)
+    except (TypeError, ValueError, AttributeError) as err:
+        raise fmt.error(
+            f"The {fmt.what} config {config_path} does not describe {article} {name} "
+            f"({_brief(err)})."
         ) from None
 
 
@@ -165,32 +201,36 @@ def _shape_table(tree: Any) -> dict[str, tuple[int, ...]]:
     }
 
 
-def _compare(where: str, found: dict, expected: dict) -> None:
+def _compare(fmt: CheckpointFormat, where: str, found: dict, expected: dict) -> None:
     """Raises one sentence naming the first structural or shape difference."""
     missing = sorted(set(expected) - set(found))
     extra = sorted(set(found) - set(expected))
     if missing or extra:
         name, side = (missing[0], "lacks") if missing else (extra[0], "has the unexpected")
-        raise EncoderCheckpointError(
+        raise fmt.error(
             f"The parameters of {where} do not fit the network of its config: "
             f"the tree {side} parameter '{name}'."
         )
     for name, shape in expected.items():
         if found[name] != shape:
-            raise EncoderCheckpointError(
+            raise fmt.error(
                 f"The parameters of {where} do not fit the network of its config: "
                 f"'{name}' has shape {found[name]} but the network needs {shape}."
             )
 
 
-def _check_params(directory: Path, params: Params, config: EncoderConfig) -> None:
+def _check_params(fmt: CheckpointFormat, directory: Path, params, config) -> None:
+    if not isinstance(config, fmt.config_type):
+        raise fmt.error(f"Saving into {directory} needs {fmt.config_type.__name__}, got "
+                        f"{type(config).__name__}.")
     try:
         found = _shape_table(params)
     except Exception as err:  # noqa: BLE001 - anything not a tree of arrays
-        raise EncoderCheckpointError(
+        raise fmt.error(
             f"The parameters to save into {directory} are not a tree of arrays ({_brief(err)})."
         ) from None
-    _compare(f"the encoder saved into {directory}", found, _shape_table(abstract_params(config)))
+    _compare(fmt, f"the {fmt.what} saved into {directory}", found,
+             _shape_table(fmt.abstract(config)))
 
 
 def load_encoder(path: str | os.PathLike) -> tuple[EncoderConfig, Params]:
@@ -207,12 +247,19 @@ def load_encoder(path: str | os.PathLike) -> tuple[EncoderConfig, Params]:
         no or a bad config JSON, the checkpoint is missing, truncated or corrupted, or its
         parameters do not fit the network built from the config.
     """
-    directory = _resolve(Path(path).absolute())
-    config = _read_config(directory)
+    return load_checkpoint(ENCODER_FORMAT, path)
+
+
+def load_checkpoint(fmt: CheckpointFormat, path: str | os.PathLike) -> tuple[Any, Any]:
+    """``load_encoder`` for a network of format ``fmt``: (config, params); failures raise
+    ``fmt.error``."""
+    err_type = fmt.error
+    directory = _resolve(fmt, Path(path).absolute())
+    config = _read_config(fmt, directory)
     checkpoint = directory / CHECKPOINT_DIR
     if not checkpoint.is_dir():
-        raise EncoderCheckpointError(f"The encoder folder {directory} has no {CHECKPOINT_DIR}/.")
-    expected = abstract_params(config)
+        raise err_type(f"The {fmt.what} folder {directory} has no {CHECKPOINT_DIR}/.")
+    expected = fmt.abstract(config)
     sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), expected
@@ -223,26 +270,27 @@ def load_encoder(path: str | os.PathLike) -> tuple[EncoderConfig, Params]:
             item = getattr(metadata, "item_metadata", metadata)
             tree = getattr(item, "tree", item)
         except Exception as err:  # noqa: BLE001 - orbax raises many kinds
-            raise EncoderCheckpointError(
+            raise err_type(
                 f"The checkpoint {checkpoint} is truncated or corrupted: orbax cannot read its "
                 f"metadata ({type(err).__name__})."
             ) from None
         if tree is None:
-            raise EncoderCheckpointError(
+            raise err_type(
                 f"The checkpoint {checkpoint} is truncated or corrupted: it has no readable "
                 "tree metadata."
             )
-        _compare(f"the checkpoint {checkpoint}", _shape_table(tree), _shape_table(expected))
+        _compare(fmt, f"the checkpoint {checkpoint}", _shape_table(tree),
+                 _shape_table(expected))
         try:
             params = checkpointer.restore(checkpoint, target)
         except Exception as err:  # noqa: BLE001 - orbax/tensorstore raise many kinds
-            raise EncoderCheckpointError(
+            raise err_type(
                 f"The checkpoint {checkpoint} is truncated or corrupted: orbax cannot restore "
                 f"it ({type(err).__name__})."
             ) from None
     bad = [name for name, leaf in _leaves(params) if not bool(jnp.all(jnp.isfinite(leaf)))]
     if bad:
-        raise EncoderCheckpointError(
+        raise err_type(
             f"The checkpoint {checkpoint} is corrupted: parameter '{bad[0]}' is not finite."
         )
     return config, params

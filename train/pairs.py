@@ -313,10 +313,6 @@ def make_split(split: str, n_pairs: int, seed: int, cfg: ViewConfig = ViewConfig
     return PairSplit(points[:, 0], valid[:, 0], points[:, 1], valid[:, 1], label, a, b, pool)
 
 
-_PAIR_FIELDS = ("points_a", "valid_a", "points_b", "valid_b", "label", "inst_a", "inst_b")
-_POOL_FIELDS = tuple(f.name for f in dataclasses.fields(InstancePool))
-
-
 def _meta(pairs: int, seed: int, cfg: ViewConfig) -> np.ndarray:
     row = [FORMAT_VERSION, pairs, seed, cfg.num_points, cfg.grid, *cfg.dist_range,
            *cfg.elev_range_deg, cfg.fov_margin, cfg.fps_candidates, cfg.noise_sigma,
@@ -325,31 +321,40 @@ def _meta(pairs: int, seed: int, cfg: ViewConfig) -> np.ndarray:
     return np.array(row, np.float64)
 
 
-def save_pairs(path: str | os.PathLike, splits: dict[str, PairSplit], meta: np.ndarray) -> None:
-    """Writes the splits to one npz (temporary name, then rename; no pickled objects)."""
+def save_pairs(path: str | os.PathLike, splits: dict, meta: np.ndarray) -> None:
+    """Writes the splits (dataclasses whose fields are arrays and a ``pool`` dataclass of
+    arrays: ``PairSplit``, ``train.visual_pairs.VisualPairSplit``) to one npz under
+    ``meta`` (temporary name, then rename; no pickled objects)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"meta": meta}
     for name, s in splits.items():
-        arrays.update({f"{name}/{f}": getattr(s, f) for f in _PAIR_FIELDS})
-        arrays.update({f"{name}/pool_{f}": getattr(s.pool, f) for f in _POOL_FIELDS})
+        for f in dataclasses.fields(s):
+            if f.name != "pool":
+                arrays[f"{name}/{f.name}"] = getattr(s, f.name)
+        arrays.update({f"{name}/pool_{f.name}": getattr(s.pool, f.name)
+                       for f in dataclasses.fields(s.pool)})
     write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
-def _load(path: Path, meta: np.ndarray) -> dict[str, PairSplit] | None:
-    """The cached splits if ``path`` holds them for exactly ``meta``, else None."""
+def load_pairs(path: Path, meta: np.ndarray, split_type=PairSplit, pool_type=InstancePool
+               ) -> dict | None:
+    """The cached splits of ``split_type`` if ``path`` holds them for exactly ``meta``, else
+    None (a missing, damaged or differently configured file)."""
+    fields = [f.name for f in dataclasses.fields(split_type) if f.name != "pool"]
+    pool_fields = [f.name for f in dataclasses.fields(pool_type)]
     try:
         with np.load(path, allow_pickle=False) as z:
             if "meta" not in z or not np.array_equal(z["meta"], meta):
                 return None
             return {
-                name: PairSplit(
-                    *(z[f"{name}/{f}"] for f in _PAIR_FIELDS),
-                    pool=InstancePool(*(z[f"{name}/pool_{f}"] for f in _POOL_FIELDS)),
+                name: split_type(
+                    **{f: z[f"{name}/{f}"] for f in fields},
+                    pool=pool_type(**{f: z[f"{name}/pool_{f}"] for f in pool_fields}),
                 )
                 for name in SPLITS
             }
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, EOFError):
         return None
 
 
@@ -360,9 +365,18 @@ def load_or_make_pairs(path: str | os.PathLike | None, pairs: int, seed: int,
 
     A missing, damaged or differently configured cache is (re)generated and written.
     """
-    meta = _meta(pairs, seed, cfg)
+    return cached_splits(path, pairs, _meta(pairs, seed, cfg),
+                         lambda name, n, progress: make_split(name, n, seed, cfg, progress),
+                         progress)
+
+
+def cached_splits(path, pairs: int, meta: np.ndarray, make, progress: bool = False,
+                  split_type=PairSplit, pool_type=InstancePool) -> dict:
+    """Both splits of ``pairs`` pairs (10:1, ``split_sizes``) from the npz at ``path`` when it
+    holds them for ``meta``, else made by ``make(split_name, n_pairs, progress_callback)``
+    (two views a pair, counted on a tqdm bar with ``progress``) and written there."""
     if path is not None and Path(path).is_file():
-        cached = _load(Path(path), meta)
+        cached = load_pairs(Path(path), meta, split_type, pool_type)
         if cached is not None:
             return cached
     sizes = dict(zip(SPLITS, split_sizes(pairs)))
@@ -371,10 +385,7 @@ def load_or_make_pairs(path: str | os.PathLike | None, pairs: int, seed: int,
         from tqdm import tqdm
 
         bar = tqdm(total=2 * pairs, desc="rendering views", unit="view")
-    splits = {
-        name: make_split(name, n, seed, cfg, progress=bar.update if bar else None)
-        for name, n in sizes.items()
-    }
+    splits = {name: make(name, n, bar.update if bar else None) for name, n in sizes.items()}
     if bar is not None:
         bar.close()
     if path is not None:
