@@ -1,4 +1,4 @@
-"""`cavr sweep`, bad input of sweep and ablate, the category baseline (tiny stages)."""
+"""`cavr sweep`, `cavr ablate` and their bad input, the category baseline (tiny stages)."""
 
 import json
 import subprocess
@@ -13,15 +13,19 @@ from cli_helpers import TINY, cli, one_sentence, read_csv
 
 def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, env4):
     sw = tmp_path / "sweep"
-    r = cli("sweep", "--param", "epsilon_d", "--values", "1.5,3", "--episodes", "2",
-             "--batch", "2", *TINY, "--out", str(sw))
+    # 4 values of 1 room: the program of the ablation's closer-aligned-retrace rows (every
+    # parameter is traced, so sweeping epsilon_d or match_weights is one compiled program,
+    # served to whichever test runs second by the session's compilation cache)
+    values = ("1", "1.5", "3", "5")
+    r = cli("sweep", "--param", "epsilon_d", "--values", ",".join(values), "--episodes", "1",
+             "--batch", "1", *TINY, "--out", str(sw))
     assert r.returncode == 0, r.stderr
     summary = read_csv(sw / "sweep.csv")
-    assert [row["epsilon_d"] for row in summary] == ["1.5", "3"]
+    assert [row["epsilon_d"] for row in summary] == list(values)
     rows = read_csv(sw / "sweep_episodes.csv")
     assert len(rows) == 4 and (sw / "sweep.png").stat().st_size > 10_000
     metrics = json.loads((sw / "metrics.json").read_text())
-    for v in ("1.5", "3"):
+    for v in values:
         sel = [x for x in rows if float(x["epsilon_d"]) == float(v)]
         mean = np.mean([float(x["success"]) for x in sel])
         assert abs(metrics["sweep/by_value"][v]["unshuffle/success"]["mean"] - mean) < 1e-9
@@ -29,21 +33,35 @@ def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, env4):
     # The value axis is vmapped inside the one program: value 3 gives what `cavr eval` gives.
     # (Same seed twice, identical episodes.csv: test_sharding's 1- and 4-device runs.) The
     # eval is test_sharding's 4-room, 1-device program (epsilon_d is traced), loaded from the
-    # session's compilation cache; its first two rows are the sweep's episodes.
+    # session's compilation cache; its first row is the sweep's episode.
     r = subprocess.run([sys.executable, "-m", "eval.cli.main", "eval", "--set", "epsilon_d=3",
                         "--episodes", "4", "--batch", "4", "--devices", "1", *TINY,
                         "--out", str(tmp_path / "eval_a")], capture_output=True, text=True,
                        env=env4)
     assert r.returncode == 0, r.stderr
-    ev = read_csv(tmp_path / "eval_a" / "episodes.csv")[:2]
+    ev = read_csv(tmp_path / "eval_a" / "episodes.csv")[:1]
     sel = [x for x in rows if float(x["epsilon_d"]) == 3.0]
-    assert len(ev) == len(sel) == 2
+    assert len(ev) == len(sel) == 1
     for a, b in zip(ev, sel):
         assert a["episode_id"] == b["episode_id"]
         for k in ("success", "fixed_strict", "steps_walkthrough", "matches"):
             assert float(a[k]) == float(b[k]), k
         for k in ("energy_remaining", "coverage", "objects_seen_close"):
             assert abs(float(a[k]) - float(b[k])) < 1e-4, k
+
+
+def test_ablation_table_has_every_cell(tmp_path):
+    """After the sweep test in this file (one worker, in order): its closer-aligned-retrace
+    rows are the sweep's program, loaded from the compilation cache."""
+    out = tmp_path / "ablate"
+    r = cli("ablate", "--episodes", "1", "--batch", "1", *TINY, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    md = (out / "ablation.md").read_text()
+    body = [x for x in md.splitlines() if x.startswith("| closer") or x.startswith("| coverage")]
+    assert len(body) == 8
+    rows = read_csv(out / "episodes.csv")
+    assert {(x["exploration"], x["match_weights"]) for x in rows} == {
+        (e, w) for e in ("cavr", "coverage") for w in ("uniform", "visual", "geometric", "both")}
 
 
 def test_sweep_and_ablate_bad_input(tmp_path):
