@@ -165,7 +165,6 @@ def default_params() -> Params:
 
 PARAM_NAMES = Params._fields
 INT_PARAMS = ("dbscan_min_samples", "match_weights")
-NOISE_PARAMS = sensors.NOISE_NAMES
 
 
 class NoiseKeys(NamedTuple):

@@ -72,6 +72,12 @@ def pair_loss(params, config: EncoderConfig, batch, margin: float):
     apply = jax.vmap(lambda p, v: PointNet2Encoder(config).apply({"params": params}, p, v))
     emb = apply(jnp.concatenate([pa, pb]), jnp.concatenate([va, vb]))
     ea, eb = jnp.split(emb, 2)
+    return contrastive_loss(ea, eb, label, margin)
+
+
+def contrastive_loss(ea, eb, label, margin: float):
+    """Mean of ``(1 - s)^2`` over positive pairs and ``max(0, s - margin)^2`` over negative
+    ones, ``s`` the cosine similarity of unit embeddings ``ea``, ``eb`` (B, D)."""
     sim = jnp.sum(ea * eb, axis=-1)
     y = label.astype(jnp.float32)
     loss = y * (1.0 - sim) ** 2 + (1.0 - y) * jnp.maximum(sim - margin, 0.0) ** 2

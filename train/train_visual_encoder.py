@@ -57,6 +57,7 @@ from eval.cli.args import Parser, UsageError, int_at_least
 from train.metrics import accuracy_at, best_threshold, roc_auc
 from train.pairs import split_sizes
 from train.run_files import RunError, write_json
+from train.train_encoder import ADAM, MARGIN, contrastive_loss
 from train.visual_pairs import (
     DEFAULT_VIEWS,
     VisualPairSplit,
@@ -64,8 +65,6 @@ from train.visual_pairs import (
     load_or_make_pairs,
 )
 
-ADAM = {"learning_rate": 1e-3, "b1": 0.9, "b2": 0.999, "eps": 1e-8}
-MARGIN = 0.3
 DEFAULT_PAIRS = 8800  # 8,000 train + 800 test
 DEFAULT_EPOCHS = 5
 DEFAULT_BATCH = 64
@@ -89,9 +88,7 @@ def pair_loss(params: VisualParams, batch, margin: float):
     emb = embed_masked(encode_frames(params, jnp.concatenate([ra, rb])),
                        jnp.concatenate([ma, mb]))
     ea, eb = jnp.split(emb, 2)
-    sim = jnp.sum(ea * eb, axis=-1)
-    y = label.astype(jnp.float32)
-    return jnp.mean(y * (1.0 - sim) ** 2 + (1.0 - y) * jnp.maximum(sim - margin, 0.0) ** 2)
+    return contrastive_loss(ea, eb, label, margin)
 
 
 def make_optimizer(learning_rate: float = ADAM["learning_rate"]) -> optax.GradientTransformation:
