@@ -34,6 +34,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from cavr_jax import changes, entities, executor, exploration, features, retrace
+from cavr_jax.features import DEFAULT_FEATURES, FeatureConfig
 from cavr_jax.matching import METHODS, MODES
 from cavr_jax.navigation import AgentState, ExploreConfig, init_agent_state
 
@@ -66,6 +67,7 @@ class AgentConfig:
     max_goals: int = 6
     match_method: str = "hungarian"
     use_encoder: bool = True
+    features: FeatureConfig = DEFAULT_FEATURES  # the per-pixel visual feature (v)
 
     def __post_init__(self):
         if self.match_method not in METHODS:
@@ -85,6 +87,23 @@ def walk_frames_bytes(x: ExploreConfig) -> int:
     """Bytes of the walkthrough frames the agent keeps (`WalkFrames`) under config `x`."""
     k = x.kept_intr
     return x.walk_capacity * (k.height * k.width * (4 + 3) + 5 * 4)
+
+
+class Models(NamedTuple):
+    """The learned parts an agent may be handed, each None where unused: the PointNet++
+    encoder's parameters (`geometric`), the learned visual extractor (`visual`: a
+    `cavr_jax.visual_encoder.VisualParams`, used when `AgentConfig.features` is of kind
+    "learned_cnn") and the semantic search network (`semantic`:
+    `cavr_jax.semantic.SemanticParams`, used by the semantic walkthrough)."""
+
+    geometric: Any = None
+    visual: Any = None
+    semantic: Any = None
+
+
+def as_models(models) -> Models:
+    """`models` as a `Models`: a bare parameter tree (or None) is the geometric encoder's."""
+    return models if isinstance(models, Models) else Models(geometric=models)
 
 
 class PlanInputs(NamedTuple):
@@ -130,10 +149,12 @@ class CAVRAgent:
                          executor.init_exec_state(zeros, zeros, jnp.zeros(k, bool), x))
 
     # -- walkthrough -------------------------------------------------------------------------
-    def walkthrough_step(self, state: CAVRState, obs, params: AgentParams, budget=None):
+    def walkthrough_step(self, state: CAVRState, obs, params: AgentParams, budget=None,
+                         models: Models = Models()):
         """One walkthrough step: remember the frame, choose the next action.
 
-        `budget`: the task's walkthrough step budget (capped at the static one).
+        `budget`: the task's walkthrough step budget (capped at the static one); `models`:
+        the learned parts (the semantic walkthrough reads `models.semantic`).
         Returns `(state, action_id, info)`; `info` holds the maps (for figures)."""
         nav = state.nav
         t = jnp.minimum(nav.step, state.frames.pose.shape[0] - 1)
@@ -144,13 +165,18 @@ class CAVRAgent:
             fr.depth.at[t].set(jnp.where(keep, x.keep_frame(obs.depth), fr.depth[t])),
             fr.rgb.at[t].set(jnp.where(keep, x.keep_frame(obs.rgb), fr.rgb[t])),
             fr.pose.at[t].set(jnp.where(keep, obs.pose.astype(jnp.float32), fr.pose[t])))
+        nav, action = self.walk(nav, obs, exploration.ExploreParams(params.epsilon_d, budget),
+                                models)
+        info = {"observation_distance": nav.map.observation_distance,
+                "obstacle": nav.map.obstacle, "explored_free": nav.map.explored_free}
+        return state._replace(nav=nav, frames=frames), action, info
+
+    def walk(self, nav, obs, explore_params, models: Models):
+        """The walkthrough policy's step: `(nav, action)`."""
+        del models
         walk = exploration.coverage_step if self.walk_policy == "coverage" else \
             exploration.explore_step
-        nav, action = walk(nav, obs, exploration.ExploreParams(params.epsilon_d, budget),
-                           self.cfg.explore)
-        info = {"observation_distance": nav.map.observation_distance,
-                "obstacle": nav.map.obstacle}
-        return state._replace(nav=nav, frames=frames), action, info
+        return walk(nav, obs, explore_params, self.cfg.explore)
 
     # -- unshuffle ---------------------------------------------------------------------------
     def start_unshuffle(self, state: CAVRState) -> CAVRState:
@@ -158,8 +184,10 @@ class CAVRAgent:
         return state._replace(nav=retrace.start_retrace(state.nav, self.cfg.explore),
                               cloud=changes.empty_diff_cloud(self.cfg.diff))
 
-    def unshuffle_step(self, state: CAVRState, obs, params: AgentParams):
-        """One retrace step; the aligned frame pair updates the diff-cloud.
+    def unshuffle_step(self, state: CAVRState, obs, params: AgentParams,
+                       models: Models = Models()):
+        """One retrace step; the aligned frame pair updates the diff-cloud (the pixels'
+        visual features from `AgentConfig.features`, with `models.visual` for a learned one).
 
         Returns `(state, action_id, info)`; `info["aligned_frame"]`: the walkthrough frame
         this observation was aligned with (-1: none)."""
@@ -171,12 +199,16 @@ class CAVRAgent:
         cloud = changes.update_diff_cloud(
             # features of the aligned walkthrough frame, computed here rather than stored for
             # every frame: (T_w, H, W, F) float32 would be the largest buffer of the episode
-            state.cloud, fr.depth[kk], features.pixel_features(fr.rgb[kk]), fr.pose[kk],
-            x.keep_frame(obs.depth), features.pixel_features(x.keep_frame(obs.rgb)), obs.pose,
+            state.cloud, fr.depth[kk], self.features(fr.rgb[kk], models), fr.pose[kk],
+            x.keep_frame(obs.depth), self.features(x.keep_frame(obs.rgb), models), obs.pose,
             k >= 0, x.kept_intr, params.change_threshold, self.cfg.diff)
         info = {"aligned_frame": k, "moved_count": cloud.moved.count,
                 "protruding_count": cloud.protruding.count}
         return state._replace(nav=nav, cloud=cloud), action, info
+
+    def features(self, rgb, models: Models):
+        """Per-pixel visual features of one kept frame (H, W, F)."""
+        return features.pixel_features(rgb, self.cfg.features, models.visual)
 
     # -- goals -------------------------------------------------------------------------------
     def entities(self, state: CAVRState, params: AgentParams, encoder_params=None):
@@ -244,5 +276,5 @@ class CAVRAgent:
         return {"observation_distance": m.observation_distance, "obstacle": m.obstacle}
 
 
-__all__ = ["AgentConfig", "AgentParams", "CAVRAgent", "CAVRState", "PlanInputs",
-           "WalkFrames", "default_params"]
+__all__ = ["AgentConfig", "AgentParams", "CAVRAgent", "CAVRState", "Models", "PlanInputs",
+           "WalkFrames", "as_models", "default_params"]

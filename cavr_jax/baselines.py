@@ -2,6 +2,9 @@
 
 - `coverage`: CAVR with the coverage walkthrough (TIDEE-style random unseen cells), the
   paper's exploration ablation (`CAVRAgent(walk_policy="coverage")`, see `cavr_jax.registry`);
+- `SemanticAgent`: CAVR with the semantic-search walkthrough (after MaSS: a learned prior of
+  where objects lie, `cavr_jax.semantic`, handed over as `Models.semantic`), the third row of
+  the paper's exploration ablation;
 - `CategoryAgent`: CAVR whose matching is restricted to pairs of the same category label,
   labels handed over by the episode (`PlanInputs.labels`: a stand-in for a detector);
 - `OracleAgent`: CAVR's exploration and executor, with the true changes as goals
@@ -18,8 +21,21 @@ import jax.numpy as jnp
 from jax import Array
 
 from cavr_jax import actions as A
-from cavr_jax import executor
-from cavr_jax.agent import AgentConfig, CAVRAgent, PlanInputs
+from cavr_jax import executor, exploration, semantic
+from cavr_jax.agent import AgentConfig, CAVRAgent, Models, PlanInputs
+
+
+@dataclasses.dataclass(frozen=True)
+class SemanticAgent(CAVRAgent):
+    """CAVR whose walkthrough is semantic search (`exploration.semantic_step`); the unshuffle
+    retraces it, as CAVR's does."""
+
+    def walk(self, nav, obs, explore_params, models: Models):
+        if models.semantic is None:
+            raise ValueError("the semantic agent needs Models.semantic (load_semantic_model).")
+        x = self.cfg.explore
+        prior = lambda m: semantic.object_prior(models.semantic, m, x)  # noqa: E731
+        return exploration.semantic_step(nav, obs, explore_params, x, prior)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,14 +77,14 @@ class NullAgent:
     def _done(self, state: NullState):
         return NullState(state.steps + 1), jnp.int32(A.DONE)
 
-    def walkthrough_step(self, state, obs, params, budget=None):
+    def walkthrough_step(self, state, obs, params, budget=None, models=None):
         state, action = self._done(state)
         return state, action, {}
 
     def start_unshuffle(self, state):
         return state
 
-    def unshuffle_step(self, state, obs, params):
+    def unshuffle_step(self, state, obs, params, models=None):
         state, action = self._done(state)
         return state, action, {"aligned_frame": jnp.int32(-1)}
 
@@ -86,4 +102,4 @@ class NullAgent:
         return executor.empty_report()
 
 
-__all__ = ["CategoryAgent", "NullAgent", "OracleAgent"]
+__all__ = ["CategoryAgent", "NullAgent", "OracleAgent", "SemanticAgent"]

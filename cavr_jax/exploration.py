@@ -24,6 +24,9 @@ turns); the episode starts with one sweep. It walks at ``walk_pitch_deg`` = -30:
 candidate pose is left or after ``budget`` actions. Unknown cells are planned through; a
 failed ``MOVE_AHEAD`` blocks the lattice cell ahead for good.
 
+Semantic search (``semantic_step``, after MaSS): CAVR's targets, ranked by a learned prior of
+where objects lie instead of by ``m_o``.
+
 Coverage (TIDEE-style): a random reachable cell whose block was never seen, kept until
 reached, seen, unreachable or stale; ``DONE`` when none is left (``coverage_wander``: random
 known-floor cells until the budget ends).
@@ -62,9 +65,9 @@ from cavr_jax.navigation import (
 from cavr_jax.mapping import MapState
 from cavr_jax.planning import UNREACHABLE, lattice_free_from_obstacles
 
-__all__ = ["AgentState", "ExploreConfig", "ExploreParams", "coverage_step", "default_params",
-           "explore_step", "init_agent_state", "pending_targets", "state_memory_bytes",
-           "wedge_size"]
+__all__ = ["AgentState", "ExploreConfig", "ExploreParams", "SEMANTIC_LEVELS", "block_stats",
+           "coverage_step", "default_params", "explore_step", "init_agent_state",
+           "pending_targets", "pool_blocks", "semantic_step", "state_memory_bytes", "wedge_size"]
 
 _LEVEL_SCALE = 1e4  # level * scale - path length: path lengths stay far below the scale
 
@@ -117,6 +120,12 @@ def _pool(x: Array, cfg: ExploreConfig, fn, fill) -> Array:
         sl.append(slice(start + lo, start + lo + lk * s))
     xp = jnp.pad(x, pads, constant_values=fill)[tuple(sl)]
     return fn(xp.reshape(lat[0], s, lat[1], s), axis=(1, 3))
+
+
+def pool_blocks(x: Array, cfg: ExploreConfig, fn, fill) -> Array:
+    """Map cells (n_x, n_y) reduced to lattice blocks (Lx, Ly) by ``fn`` (e.g. ``jnp.mean``;
+    cells outside the map count as ``fill``)."""
+    return _pool(x, cfg, fn, fill)
 
 
 def block_stats(m: MapState, cfg: ExploreConfig) -> tuple[Array, Array, Array]:
@@ -177,7 +186,10 @@ def _car_candidates(value, floor, free, d_from, eps, cfg):
     return cand, jnp.where(cand, level * _LEVEL_SCALE - d_from, -jnp.inf)
 
 
-def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool, budget=None):
+SEMANTIC_LEVELS = 10  # the semantic walkthrough ranks target blocks by tenths of the prior
+
+
+def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool, budget=None, prior=None):
     n_look = len(cfg.look_around)
     lx, ly = cfg.lat_shape
     eps = jnp.asarray(eps, jnp.float32)
@@ -211,6 +223,9 @@ def _walk_step(state, obs, eps, cfg: ExploreConfig, coverage: bool, budget=None)
             at_wp, _count_attempts(attempts, value, pos, heading, eps, cfg), attempts
         )
         value = jnp.where(attempts < cfg.max_attempts, value, 0.0)
+        if prior is not None:  # semantic search: the same targets, ranked by the prior
+            level = jnp.floor(jnp.clip(prior(st.map), 0.0, 1.0) * SEMANTIC_LEVELS)
+            value = jnp.where(value > 0, cfg.score_bin * (1.0 + level), 0.0)
         cand, util = _car_candidates(value, floor, free, d_from, eps, cfg)
         flat = jnp.argmax(util.ravel())
         best = jnp.stack([flat // (4 * ly), (flat // 4) % ly, flat % 4]).astype(jnp.int32)
@@ -267,6 +282,19 @@ def coverage_step(
 ) -> tuple[AgentState, Array]:
     """One coverage-baseline step (seeded random targets); as ``explore_step``."""
     return _walk_step(state, obs, params.epsilon_d, cfg, coverage=True, budget=params.budget)
+
+
+def semantic_step(
+    state: AgentState, obs, params: ExploreParams, cfg: ExploreConfig, prior
+) -> tuple[AgentState, Array]:
+    """One semantic-search walkthrough step (after MaSS, Trabucco et al. 2022): the targets of
+    ``explore_step`` (blocks not yet seen within ``epsilon_d``, frontiers), each worth its
+    prior, ``prior(map) -> (Lx, Ly)`` in [0, 1] (e.g. ``cavr_jax.semantic.object_prior``: a
+    network's probability that an object lies there), binned in tenths; the pose whose view
+    wedge holds the highest bin wins, ties to the shortest path. As ``explore_step``
+    otherwise."""
+    return _walk_step(state, obs, params.epsilon_d, cfg, coverage=False, budget=params.budget,
+                      prior=prior)
 
 
 def pending_targets(state: AgentState, params: ExploreParams, cfg: ExploreConfig) -> Array:

@@ -1,7 +1,7 @@
 """The agents, in one registry: name -> how to build it and what it needs.
 
 `needs` says what the episode must hand the agent at planning time (`agent.PlanInputs`):
-`encoder` (the PointNet++ parameters), `labels` (a category label per entity, from the
+`encoder` (the PointNet++ parameters), `semantic` (the semantic search network), `labels` (a category label per entity, from the
 simulator's truth: a stand-in for a detector), `truth` (the true changes). The CLI, the
 jobs and the benches read this table; adding an agent is one module and one line here
 (docs/AGENTS.md). The classes are named by path and imported when an agent is made, so
@@ -14,7 +14,7 @@ import dataclasses
 import importlib
 from typing import Any, Callable
 
-NEEDS = ("encoder", "labels", "truth")
+NEEDS = ("encoder", "labels", "truth", "semantic")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +48,8 @@ AGENTS: dict[str, AgentSpec] = {s.name: s for s in (
     AgentSpec("coverage", "cavr_jax.agent:CAVRAgent", ("encoder",),
               "CAVR with the coverage walkthrough (exploration ablation)",
               (("walk_policy", "coverage"),)),
+    AgentSpec("semantic", "cavr_jax.baselines:SemanticAgent", ("encoder", "semantic"),
+              "CAVR with a semantic-search walkthrough (MaSS-style learned object prior)"),
     AgentSpec("category", "cavr_jax.baselines:CategoryAgent", ("encoder", "labels"),
               "CAVR matching only within ground-truth shape families (a detector stand-in)"),
     AgentSpec("oracle", "cavr_jax.baselines:OracleAgent", ("truth",),

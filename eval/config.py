@@ -5,6 +5,7 @@ configuration here; nothing here reads an argparse Namespace."""
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 import os
 
@@ -108,6 +109,41 @@ def load_encoder_params(path):
         return None, None  # no shipped checkpoint in this checkout: random-free visual-only
     cfg, params = encoder_io.load_encoder(path)
     return cfg, params
+
+
+def shipped_checkpoint(name: str) -> str:
+    """The folder of a checkpoint shipped in the package (`cavr_jax/checkpoints/<name>`)."""
+    from cavr_jax import encoder_io
+
+    return os.path.join(os.path.dirname(encoder_io.__file__), "checkpoints", name)
+
+
+def load_models(cfg: EP.EpisodeConfig, encoder=None, visual_encoder=None, semantic_model=None):
+    """The learned parts `cfg`'s agent needs (`cavr_jax.agent.Models`) and the geometric
+    encoder's config: each from its path, or the shipped checkpoint where the path is None.
+    A missing shipped geometric encoder leaves the agent visual-only; a missing learned part
+    the setting asks for, or a bad checkpoint, is a UsageError naming the path.
+
+    Returns `(encoder config or None, Models)`."""
+    from cavr_jax.agent import Models
+
+    needs = cfg.needs()
+    enc_cfg, geometric = load_encoder_params(encoder) if "encoder" in needs else (None, None)
+    learned = {}
+    for need, flag, path, module, load, error in (
+            ("visual", "--visual-encoder", visual_encoder, "cavr_jax.visual_encoder",
+             "load_visual_encoder", "VisualEncoderCheckpointError"),
+            ("semantic", "--semantic-model", semantic_model, "cavr_jax.semantic",
+             "load_semantic_model", "SemanticCheckpointError")):
+        if need not in needs:
+            continue
+        mod = importlib.import_module(module)
+        try:
+            learned[need] = getattr(mod, load)(path or shipped_checkpoint(need))
+        except getattr(mod, error) as err:
+            raise UsageError(f"{flag}: {err}") from None
+    visual, semantic = learned.get("visual"), learned.get("semantic")
+    return enc_cfg, Models(geometric, visual, semantic)
 
 
 def episode_config(agent: str, dataset: str, preset: str, static_over: dict,

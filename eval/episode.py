@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 from typing import NamedTuple
 
 import jax
@@ -21,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cavr_jax import agent as AG
-from cavr_jax import changes, executor, features
+from cavr_jax import changes, executor, features, visual_encoder
 from cavr_jax.geometry import Intrinsics
 from cavr_jax.mapping import MapConfig
 from cavr_jax.matching import METHODS
@@ -45,6 +46,10 @@ from envs.observe import KERNELS as RENDER_KERNELS
 AGENTS = tuple(AGENT_REGISTRY)
 MAP_CELLS = {"roomr": 256, "mrmir": 512}  # 5 cm cells per side: 12.8 m and 25.6 m
 CATEGORY_RADIUS = 0.5  # an entity takes the label of the nearest object within this (metres)
+# The per-pixel visual feature of the diff-cloud: the HSV patch histogram, or the learned CNN
+# (`cavr_jax.visual_encoder`, handed over as `Models.visual`); both 32-dimensional.
+VISUAL_FEATURES = {"hsv": features.DEFAULT_FEATURES,
+                   "learned": features.FeatureConfig(kind=visual_encoder.KIND)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,9 +73,12 @@ class EpisodeConfig:
     level: str = "standard"  # of the dataset (`envs.levels`): which template its rooms fill
     render_capacity: tuple[int, ...] | None = None  # from the dataset (`for_dataset`)
     render_kernel: str = "scan"  # frame search: scan, pallas, pallas-shade (RENDER_KERNELS)
+    visual_feature: str = "hsv"  # the diff-cloud's per-pixel feature (VISUAL_FEATURES)
 
     def __post_init__(self):
         for name, value, allowed in (("agent", self.agent, tuple(AGENT_REGISTRY)),
+                                     ("visual_feature", self.visual_feature,
+                                      tuple(VISUAL_FEATURES)),
                                      ("family", self.family, tuple(MAP_CELLS)),
                                      ("level", self.level, LEVELS),
                                      ("match_method", self.match_method, METHODS),
@@ -114,21 +122,26 @@ class EpisodeConfig:
 
     def diff(self) -> changes.DiffCloudConfig:
         return changes.DiffCloudConfig(capacity=self.diff_capacity,
-                                       feat_dim=features.DEFAULT_FEATURES.dim)
+                                       feat_dim=VISUAL_FEATURES[self.visual_feature].dim)
 
     def agent_config(self) -> AG.AgentConfig:
         # the agent computes embeddings only when it is also given the encoder's parameters
         return AG.AgentConfig(explore=self.explore(), diff=self.diff(),
                               max_entities=self.max_entities, max_goals=self.max_goals,
-                              match_method=self.match_method, use_encoder=self.use_encoder)
+                              match_method=self.match_method, use_encoder=self.use_encoder,
+                              features=VISUAL_FEATURES[self.visual_feature])
 
     def make_agent(self):
         """The agent of `cavr_jax.registry` this config names, built for it."""
         return make_agent(self.agent, self.agent_config())
 
     def needs(self) -> tuple[str, ...]:
-        """What the agent's registry entry asks the episode to hand over."""
-        return AGENT_REGISTRY[self.agent].needs
+        """What the agent's registry entry asks the episode to hand over (with "visual" when
+        the learned visual feature is chosen and the agent builds a diff-cloud)."""
+        needs = AGENT_REGISTRY[self.agent].needs
+        if self.visual_feature == "learned" and not getattr(self.make_agent(), "passive", False):
+            needs = needs + ("visual",)
+        return needs
 
 
 class Params(NamedTuple):
@@ -193,6 +206,12 @@ def _sense(cfg: EpisodeConfig, params: Params, key, t, obs, gain, drift, active)
     return seen, drift, sensors.move_offset(k_move, noise)
 
 
+def _models_arg(method, models: AG.Models) -> dict:
+    """`{"models": models}` for an agent step that takes the learned parts (a `models`
+    parameter, docs/AGENTS.md), else nothing: agents written without it keep working."""
+    return {"models": models} if "models" in inspect.signature(method).parameters else {}
+
+
 def _walkthrough_truth(close, seen, obs, sim, cfg: EpisodeConfig):
     """Ground-truth walkthrough diagnostics of one frame (its pixels back-projected once).
 
@@ -250,7 +269,7 @@ def category_labels(cfg: EpisodeConfig, task: E.Task, centroid, valid, qpos, noi
     return jnp.where(valid, jnp.where(flip, rand, label), -1)
 
 
-def plan_inputs(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key):
+def plan_inputs(cfg: EpisodeConfig, params: Params, task: E.Task, models: AG.Models, key):
     """What the agent's registry entry needs at planning time (`cavr_jax.agent.PlanInputs`)."""
     needs = cfg.needs()
     keys = jax.random.split(key)
@@ -260,15 +279,16 @@ def plan_inputs(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
         return category_labels(cfg, task, centroid, valid, qpos[part], params.label_noise,
                                keys[part])
 
-    return AG.PlanInputs(encoder_params if "encoder" in needs else None,
+    return AG.PlanInputs(models.geometric if "encoder" in needs else None,
                          labels if "labels" in needs else None,
                          _oracle_goals(cfg, task) if "truth" in needs else None)
 
 
 def _walkthrough(cfg: EpisodeConfig, agent, params: Params, task: E.Task, key, record: bool,
-                 noise_key=None):
+                 noise_key=None, models: AG.Models = AG.Models()):
     """The walkthrough stage: (final env state, agent state, closest distance per object,
-    floor cells seen, per-step records (with `record`, static: frames and maps; else None)).
+    floor cells seen, per-step records (with `record`, static: frames and maps; a function:
+    `record(info)` of the agent's step info; else None)).
     The ground-truth diagnostics see the exact frames, the agent its noisy ones (`noise_key`:
     the stage's noise key, default from `key`)."""
     ecfg = cfg.env()
@@ -283,9 +303,12 @@ def _walkthrough(cfg: EpisodeConfig, agent, params: Params, task: E.Task, key, r
         ws = E.observed(ecfg, ws)  # the one render of the body (reset and step leave it)
         close, floor = _walkthrough_truth(close, floor, ws.obs, ws.sim, cfg)
         obs, drift, offset = _sense(cfg, params, nk, t, ws.obs, ones, drift, ~ws.done)
-        ag, a, info = agent.walkthrough_step(ag, obs, ap, budget)
+        ag, a, info = agent.walkthrough_step(ag, obs, ap, budget, **_models_arg(
+            agent.walkthrough_step, models))
         rec = None
-        if record:
+        if callable(record):
+            rec = record(info)
+        elif record:
             rec = {"depth": obs.depth, "rgb": obs.rgb, "pose": obs.pose, "action": a,
                    "done": ws.done, **info}
         return (E.step(ecfg, ws, a, zero3, interactions=False, observe_now=False,
@@ -322,11 +345,13 @@ def _passive_episode(cfg: EpisodeConfig, agent, params: AG.AgentParams, task: E.
             "objects_seen": none, **plan, **executor.empty_report(), **agent.report(state)}
 
 
-def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params, key,
+def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
                 record: bool = False):
-    """One episode of one room. Returns a dict of metrics and diagnostics (scalars, the keys
-    of `eval.results`); with `record` (static) also a dict of per-step records for figures
-    (`eval.jobs.visualize`)."""
+    """One episode of one room. `models`: the learned parts (`cavr_jax.agent.Models`; a bare
+    parameter tree is the geometric encoder's). Returns a dict of metrics and diagnostics
+    (scalars, the keys of `eval.results`); with `record` (static) also a dict of per-step
+    records for figures (`eval.jobs.visualize`)."""
+    models = AG.as_models(models)
     ecfg = cfg.env()
     agent = cfg.make_agent()
     ap = params.agent()
@@ -337,14 +362,15 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     key_walk, key_label = jax.random.split(key)
     nk = noise_keys(params, key)
     ws, ag, close, floor, walk_rec = _walkthrough(cfg, agent, params, task, key_walk, record,
-                                                  nk.walk)
+                                                  nk.walk, models)
 
     def unsh_body(carry, t):
         us, ag, drift = carry
         us = E.observed(ecfg, us)
         obs, drift, offset = _sense(cfg, params, nk.unshuffle, t, us.obs, nk.gain, drift,
                                     ~us.done)
-        ag, a, info = agent.unshuffle_step(ag, obs, ap)
+        ag, a, info = agent.unshuffle_step(ag, obs, ap, **_models_arg(agent.unshuffle_step,
+                                                                      models))
         aligned = info["aligned_frame"] >= 0
         rec = aligned
         if record:
@@ -362,7 +388,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     aligned = unsh_rec["aligned"] if record else unsh_rec
     unshuffle_steps = us.steps
 
-    ag, plan = agent.plan(ag, ap, plan_inputs(cfg, params, task, encoder_params, key_label))
+    ag, plan = agent.plan(ag, ap, plan_inputs(cfg, params, task, models, key_label))
     nav_budget = task.fields["nav_budget"]  # per-object navigation budget of the task
     us = us.replace(done=jnp.bool_(False), steps=jnp.int32(0))
 
@@ -419,10 +445,11 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, encoder_params
     return out, trace
 
 
-def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key):
+def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, models=None):
     """The walkthrough stage alone (for exploration studies): ground-truth diagnostics."""
     agent = cfg.make_agent()
-    ws, _, close, floor, _ = _walkthrough(cfg, agent, params, task, key, False)
+    ws, _, close, floor, _ = _walkthrough(cfg, agent, params, task, key, False,
+                                          models=AG.as_models(models))
     valid = task.fields["obj_valid"]
     seen = jnp.isfinite(close) & valid
     return {"objects_seen_close": jnp.sum(valid & (close <= params.epsilon_d)),
@@ -432,21 +459,35 @@ def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key):
             "min_distance": jnp.where(valid, close, jnp.nan)}
 
 
+def walkthrough_records(cfg: EpisodeConfig, params: Params, task: E.Task, key, record_fn,
+                        models=None):
+    """`record_fn(info)` at every walkthrough step (`info`: the agent's step info, e.g. its
+    maps), stacked over the `walk_steps + 1` steps (for training on walkthroughs)."""
+    agent = cfg.make_agent()
+    return _walkthrough(cfg, agent, params, task, key, record_fn,
+                        models=AG.as_models(models))[4]
+
+
 @functools.lru_cache(maxsize=None)
 def walkthrough_program(cfg: EpisodeConfig):
-    return jax.jit(jax.vmap(functools.partial(run_walkthrough, cfg), in_axes=(None, 0, 0)))
+    """jit(vmap(run_walkthrough)) over rooms: (params, tasks, keys[, models]) -> dict."""
+    def program(params, tasks, keys, models=None):
+        return jax.vmap(functools.partial(run_walkthrough, cfg, models=models),
+                        in_axes=(None, 0, 0))(params, tasks, keys)
+
+    return jax.jit(program)
 
 
 @functools.lru_cache(maxsize=None)
 def episode_program(cfg: EpisodeConfig):
-    """jit(vmap(run_episode)) over rooms: (params, tasks, encoder_params, keys) -> dict."""
+    """jit(vmap(run_episode)) over rooms: (params, tasks, models, keys) -> dict."""
     fn = functools.partial(run_episode, cfg)
     return jax.jit(jax.vmap(fn, in_axes=(None, 0, None, 0)))
 
 
 @functools.lru_cache(maxsize=None)
 def record_program(cfg: EpisodeConfig):
-    """jit(run_episode(record=True)) for one room: (params, task, encoder_params, key)."""
+    """jit(run_episode(record=True)) for one room: (params, task, models, key)."""
     return jax.jit(functools.partial(run_episode, cfg, record=True))
 
 
@@ -474,6 +515,6 @@ def sweep_program(cfg: EpisodeConfig):
     leading axis (`sweep_points`) too. Every parameter is traced, so a sweep of any of them
     with the same number of values is the same compiled program.
 
-    (points, tasks, encoder_params, keys) -> dict of (V, B) arrays."""
+    (points, tasks, models, keys) -> dict of (V, B) arrays."""
     inner = jax.vmap(functools.partial(run_episode, cfg), in_axes=(None, 0, None, 0))
     return jax.jit(jax.vmap(inner, in_axes=(0, None, None, None)))

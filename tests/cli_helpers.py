@@ -23,3 +23,35 @@ def one_sentence(r):
     """Exit code 2 with one line on stderr (MJX's optional-backend notices aside)."""
     lines = [x for x in r.stderr.splitlines() if x.strip() and "warp" not in x]
     return r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr
+
+
+_MANY = r"""
+import contextlib, io, json, sys, traceback
+from eval.cli.main import main
+out = []
+for argv in json.loads(sys.argv[1]):
+    o, e = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
+        try:
+            rc = main(argv)
+        except SystemExit as done:
+            rc = done.code if isinstance(done.code, int) else 1
+        except BaseException:
+            traceback.print_exc()
+            rc = 1
+    out.append([rc, o.getvalue(), e.getvalue()])
+sys.__stdout__.write("\n@@CLI_MANY@@" + json.dumps(out))
+"""
+
+
+def cli_many(*argvs, env=None):
+    """Several `cavr` commands, one after the other in one interpreter (one import of JAX,
+    and a program traced and compiled by one command serves the next). Returns one
+    CompletedProcess-like result (`returncode`, `stdout`, `stderr`) per command."""
+    import json
+
+    r = subprocess.run([sys.executable, "-c", _MANY, json.dumps([list(a) for a in argvs])],
+                       capture_output=True, text=True, env=env)
+    assert "@@CLI_MANY@@" in r.stdout, r.stderr[-3000:]
+    return [subprocess.CompletedProcess(a, rc, out, err) for a, (rc, out, err) in
+            zip(argvs, json.loads(r.stdout.split("@@CLI_MANY@@")[-1]))]

@@ -45,8 +45,9 @@ def rng():
 
 # The longest files first: pytest-xdist (--dist loadfile) hands out whole files in collection
 # order, and a long file collected last leaves the other worker idle at the end.
-SLOW_FILES = ("test_walkthrough.py", "test_sharding.py", "test_sweep.py", "test_mrmir_episode.py",
-              "test_eval.py", "test_episode.py", "test_bench_episode.py", "test_visualize.py")
+SLOW_FILES = ("test_sharding.py", "test_walkthrough.py", "test_sweep.py", "test_mrmir_episode.py",
+              "test_eval.py", "test_episode.py", "test_bench_episode.py", "test_visualize.py",
+              "test_semantic.py", "test_bench.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -4,7 +4,7 @@ import json
 import subprocess
 import sys
 
-from cli_helpers import cli, one_sentence
+from cli_helpers import cli, cli_many, one_sentence
 
 BENCHMARKS = ("render", "step", "episode", "sweep", "compile", "matching", "encoder")
 
@@ -38,26 +38,23 @@ def test_bench_render_and_step_write_json(tmp_path):
 
 
 def test_bench_bad_input(tmp_path):
-    r = cli("bench", "render", "--batch", "0")
-    assert one_sentence(r), r.stderr
-    assert r.stderr.strip().endswith("cavr bench render: --batch must be a positive integer, "
-                                     "got 0.")
-    r = cli("bench", "render", "--chunks", "0,x")
-    assert one_sentence(r), r.stderr
-    assert "cavr bench render: --chunks takes positive integers, none, pallas" in r.stderr
     # a bad value in each kind of benchmark: one sentence naming the benchmark, exit code 2
-    for args, needle in ((("step", "--reps", "-1"), "cavr bench step: --reps must be"),
-                         (("episode", "--episodes", "x"), "cavr bench episode: --episodes must"),
-                         (("sweep", "--param", "epsilon_d"), "cavr bench sweep: The following "
-                          "arguments are required: --values."),
-                         (("compile", "--top", "0"), "cavr bench compile: --top must be"),
-                         (("compile", "--preset", "huge"), "cavr bench compile: --preset: "),
-                         (("matching", "--size", "4", "0"), "cavr bench matching: --size must"),
-                         (("matching", "--tol", "tiny"), "cavr bench matching: --tol: "),
-                         (("encoder", "--embed-batch", "0"), "cavr bench encoder: --embed-batch"),
-                         (("wibble",), "cavr bench: "),
-                         ((), "cavr bench: The following arguments are required: BENCHMARK.")):
-        r = cli("bench", *args)
+    cases = ((("render", "--batch", "0"), "cavr bench render: --batch must be a positive "
+              "integer, got 0."),
+             (("render", "--chunks", "0,x"), "cavr bench render: --chunks takes positive "
+              "integers, none, pallas"),
+             (("step", "--reps", "-1"), "cavr bench step: --reps must be"),
+             (("episode", "--episodes", "x"), "cavr bench episode: --episodes must"),
+             (("sweep", "--param", "epsilon_d"), "cavr bench sweep: The following "
+              "arguments are required: --values."),
+             (("compile", "--top", "0"), "cavr bench compile: --top must be"),
+             (("compile", "--preset", "huge"), "cavr bench compile: --preset: "),
+             (("matching", "--size", "4", "0"), "cavr bench matching: --size must"),
+             (("matching", "--tol", "tiny"), "cavr bench matching: --tol: "),
+             (("encoder", "--embed-batch", "0"), "cavr bench encoder: --embed-batch"),
+             (("wibble",), "cavr bench: "),
+             ((), "cavr bench: The following arguments are required: BENCHMARK."))
+    for (args, needle), r in zip(cases, cli_many(*(("bench", *a) for a, _ in cases))):
         assert one_sentence(r), (args, r.stderr)
         assert needle in r.stderr, (args, r.stderr)
 
@@ -83,6 +80,7 @@ def test_every_command_has_a_handler():
               ("sweep", "--param", "p", "--values", "1"), ("visualize", "--episode", "0",
               "--out", "x"), ("render", "--episode", "0", "--out", "x"),
               ("merge", "--out", "x", "y"), ("train-encoder", "--out", "x"),
+              ("train-visual-encoder", "--out", "x"), ("train-semantic", "--out", "x"),
               ("bench", "sweep", "--values", "1")} | {("bench", b) for b in BENCHMARKS
                                                       if b != "sweep"}
     for argv in sorted(leaves):

@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from cli_helpers import cli_many
 
 from envs import dataset as ds
 from eval.jobs.datasets import write_dataset
@@ -56,20 +57,18 @@ def test_write_load_round_trip_and_tamper_detection(tmp_path, roomr_small):
         ds.load(str(tmp_path / "nowhere"))
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["generate", "--dataset", "roomx", "--split", "val", "--out", "{tmp}"], "Unknown dataset"),
-    (["generate", "--dataset", "roomr", "--split", "dev", "--out", "{tmp}"], "Unknown split"),
-    (["generate", "--dataset", "roomr", "--episodes", "-3", "--out", "{tmp}"], "positive"),
-    (["generate", "--dataset", "roomr", "--episodes", "5000", "--out", "{tmp}"], "between 1"),
-    (["generate", "--dataset", "roomr", "--episodes", "2", "--out", "/proc/nope"], "cavr"),
-    (["dataset-stats", "--data", "{tmp}/missing"], "does not exist"),
-])
-def test_bad_input_is_one_sentence(tmp_path, args, needle):
-    args = [a.replace("{tmp}", str(tmp_path / "out")) for a in args]
-    r = _cavr(*args)
-    assert r.returncode != 0
-    assert needle in r.stderr
-    assert "Traceback" not in r.stderr
+def test_bad_input_is_one_sentence(tmp_path):
+    cases = (
+        (["generate", "--dataset", "roomx", "--split", "val", "--out", "{tmp}"], "Unknown dataset"),
+        (["generate", "--dataset", "roomr", "--split", "dev", "--out", "{tmp}"], "Unknown split"),
+        (["generate", "--dataset", "roomr", "--episodes", "-3", "--out", "{tmp}"], "positive"),
+        (["generate", "--dataset", "roomr", "--episodes", "5000", "--out", "{tmp}"], "between 1"),
+        (["generate", "--dataset", "roomr", "--episodes", "2", "--out", "/proc/nope"], "cavr"),
+        (["dataset-stats", "--data", "{tmp}/missing"], "does not exist"))
+    argvs = [[a.replace("{tmp}", str(tmp_path / "out")) for a in args] for args, _ in cases]
+    for (args, needle), r in zip(cases, cli_many(*argvs)):
+        assert r.returncode != 0, args
+        assert needle in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
     assert not (tmp_path / "out" / "episodes.npz").exists()
 
 

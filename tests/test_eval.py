@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+from cli_helpers import cli_many
 
 
 def _eval(*args, env=None):
@@ -22,8 +23,9 @@ def _csv(path):
 
 def test_main_job_quick_default_solves_some_episodes(tmp_path):
     out = tmp_path / "run"
-    # the README's `cavr eval`, with its quick default (and XLA's optimisations, as a user has)
-    r = _eval("--out", str(out), env=dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="0"))
+    # the README's `cavr eval`, with its quick default (XLA's optimisations off, as in every
+    # test: the same rows in half the compile time, tests/conftest.py)
+    r = _eval("--out", str(out))
     assert r.returncode == 0, r.stderr
     rows = _csv(out / "episodes.csv")
     metrics = json.loads((out / "metrics.json").read_text())
@@ -70,19 +72,20 @@ def test_resume_and_config_mismatch(tmp_path):
 
 
 def test_bad_input(tmp_path):
-    for args, needle in ((["--agent", "robot"], "Unknown agent 'robot'"),
-                         (["--set", "epsilon_d=far"], "needs a number"),
-                         (["--set", "wibble=3"], "Unknown parameter 'wibble'"),
-                         (["--episodes", "0"], "positive"),
-                         (["--dataset", "kitchen"], "Unknown dataset"),
-                         (["--episodes", "2", "--devices", "64"], "--devices must be between"),
-                         (["--episodes", "2", "--batch", "1", "--encoder", str(tmp_path / "no")],
-                          "No encoder checkpoint")):
-        r = _eval(*args, "--out", str(tmp_path / "x"))
+    cases = ((["--agent", "robot"], "Unknown agent 'robot'"),
+             (["--set", "epsilon_d=far"], "needs a number"),
+             (["--set", "wibble=3"], "Unknown parameter 'wibble'"),
+             (["--episodes", "0"], "positive"),
+             (["--dataset", "kitchen"], "Unknown dataset"),
+             (["--episodes", "2", "--devices", "64"], "--devices must be between"),
+             (["--episodes", "2", "--batch", "1", "--encoder", str(tmp_path / "no")],
+              "No encoder checkpoint"))
+    results = cli_many(*(["eval", *args, "--out", str(tmp_path / "x")] for args, _ in cases))
+    for (args, needle), r in zip(cases, results):
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and "Traceback" not in r.stderr
-        # nothing claimed: the corrected command may use the same folder
-        assert not (tmp_path / "x" / "config.json").exists(), args
+    # nothing claimed: the corrected command may use the same folder
+    assert not (tmp_path / "x" / "config.json").exists()
 
 
 def test_foreign_encoder_checkpoint_is_one_sentence(tmp_path):

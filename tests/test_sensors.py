@@ -1,15 +1,13 @@
 """Sensor and actuation noise (`envs.sensors`): each model against hand-computed cases, zero
 noise bitwise exact, noisy moves in the step, and the CLI (noise reaches the agent only)."""
 
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cli_helpers import TINY, cli, one_sentence, read_csv
+from cli_helpers import cli, one_sentence
 from env_helpers import CFG, LAYOUT, functions, task
 from envs import actions as A
 from envs import env as E
@@ -156,30 +154,8 @@ def test_a_noisy_move_lands_off_its_cell_unless_that_spot_is_blocked(roomr_small
     assert moved
 
 
-NOISY = ["--set", "depth_noise=1.5", "--set", "depth_dropout=0.5", "--set", "rgb_noise=0.03",
-         "--set", "exposure_change=0.2", "--set", "pose_drift=0.005", "--set",
-         "heading_drift=0.5", "--set", "move_noise=0.02"]
-
-
-def test_noisy_eval_is_reproducible_and_reaches_the_agent_only(tmp_path, env4):
-    """test_sharding's 4-room, 1-device program (the noise is traced), from the session's
-    compilation cache: the same seed twice gives the same noisy run bitwise; the ground truth
-    (start energy) is the noiseless run's, what the agent saw is not."""
-    def run(name, *args):
-        r = subprocess.run([sys.executable, "-m", "eval.cli.main", "eval", "--episodes", "4",
-                            "--batch", "4", "--devices", "1", *TINY, *args, "--out",
-                            str(tmp_path / name)], capture_output=True, text=True, env=env4)
-        assert r.returncode == 0, r.stderr
-        return (tmp_path / name / "episodes.csv").read_text()
-
-    assert run("a", *NOISY) == run("b", *NOISY)
-    run("exact")
-    ra, re_ = read_csv(tmp_path / "a" / "episodes.csv"), read_csv(tmp_path / "exact" /
-                                                                   "episodes.csv")
-    assert [x["start_energy"] for x in ra] == [x["start_energy"] for x in re_]
-    agent_side = ("aligned_frames", "coverage", "entities_moved", "steps_walkthrough")
-    keys = [k for k in agent_side if k in ra[0]]
-    assert keys and any(x[k] != y[k] for x, y in zip(ra, re_) for k in keys)
+# The noisy `cavr eval` (same seed twice bitwise; the truth is the noiseless run's, the
+# agent's view is not) is in tests/test_sharding.py, beside the noiseless run it compares with.
 
 
 @pytest.mark.parametrize("item,needle", [("depth_noise=-1", "must be >= 0.0"),

@@ -16,6 +16,7 @@ import textwrap
 
 import pytest
 from cli_helpers import TINY as TINY_STAGES
+from cli_helpers import cli_many, read_csv
 
 from eval import episode as EP
 from eval import results as R
@@ -42,10 +43,18 @@ def _both(env, args1, args4):
         assert p.returncode == 0, err
 
 
-def test_sharded_eval_equals_single_device(tmp_path, env4):
-    d1, d4 = tmp_path / "d1", tmp_path / "d4"
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory, env4):
+    """The 4-room tiny `cavr eval` on 1 and on 4 devices, run at once: (d1, d4) folders."""
+    tmp = tmp_path_factory.mktemp("tiny_runs")
+    d1, d4 = tmp / "d1", tmp / "d4"
     _both(env4, TINY + ("--devices", "1", "--out", str(d1)),
           TINY + ("--devices", "4", "--out", str(d4)))
+    return d1, d4
+
+
+def test_sharded_eval_equals_single_device(tmp_path, env4, tiny_runs):
+    d1, d4 = tiny_runs
     # Bitwise: the same text, not just close numbers (one room per device vs four on one
     # device gives the same floats on the CPU backend).
     assert (d1 / "episodes.csv").read_text() == (d4 / "episodes.csv").read_text()
@@ -131,6 +140,27 @@ def test_null_agent_sharded_and_bad_device_counts(tmp_path, env4):
         assert needle in r.stderr and "Traceback" not in r.stderr
         line = [x for x in r.stderr.splitlines() if x.startswith("cavr eval:")]
         assert len(line) == 1 and line[0].count(". ") == 0 and line[0].endswith(".")
+
+
+NOISY = ["--set", "depth_noise=1.5", "--set", "depth_dropout=0.5", "--set", "rgb_noise=0.03",
+         "--set", "exposure_change=0.2", "--set", "pose_drift=0.005", "--set",
+         "heading_drift=0.5", "--set", "move_noise=0.02"]
+
+
+def test_noisy_eval_is_reproducible_and_reaches_the_agent_only(tmp_path, env4, tiny_runs):
+    """Sensor noise (envs.sensors) through `cavr eval`: the 1-device program above (the noise
+    is traced), twice in one interpreter. The same seed twice gives the same noisy run
+    bitwise; the ground truth (start energy) is the noiseless run's, what the agent saw is
+    not."""
+    runs = cli_many(*(("eval", *TINY, "--devices", "1", *NOISY, "--out", str(tmp_path / n))
+                      for n in ("a", "b")), env=env4)
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr[-2000:]
+    a, b = ((tmp_path / n / "episodes.csv").read_text() for n in ("a", "b"))
+    assert a == b
+    ra, re_ = read_csv(tmp_path / "a" / "episodes.csv"), read_csv(tiny_runs[0] / "episodes.csv")
+    assert [x["start_energy"] for x in ra] == [x["start_energy"] for x in re_]
+    agent_side = ("aligned_frames", "coverage", "entities_moved", "steps_walkthrough")
+    assert any(x[k] != y[k] for x, y in zip(ra, re_) for k in agent_side)
 
 
 # --- multi-host helpers (no real processes) ------------------------------------------------

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cli_helpers import TINY, cli, one_sentence, read_csv
+from cli_helpers import TINY, cli, cli_many, one_sentence, read_csv
 
 
 def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, env4):
@@ -51,33 +51,43 @@ def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, env4):
 
 
 def test_ablation_table_has_every_cell(tmp_path):
-    """After the sweep test in this file (one worker, in order): its closer-aligned-retrace
-    rows are the sweep's program, loaded from the compilation cache."""
+    """The semantic exploration row with the shipped semantic network, under the four
+    matching weights: one sweep program over the weight modes (the closer-aligned-retrace
+    and coverage rows are the same program with another walk, tested in
+    tests/test_walkthrough.py and by the sweep above)."""
     out = tmp_path / "ablate"
-    r = cli("ablate", "--episodes", "1", "--batch", "1", *TINY, "--out", str(out))
+    r = cli("ablate", "--exploration", "semantic", "--episodes", "1", "--batch", "1", *TINY,
+            "--out", str(out))
     assert r.returncode == 0, r.stderr
     md = (out / "ablation.md").read_text()
-    body = [x for x in md.splitlines() if x.startswith("| closer") or x.startswith("| coverage")]
-    assert len(body) == 8
+    body = [x for x in md.splitlines() if x.startswith("| semantic")]
+    assert len(body) == 4 and all(x.count("[") == 4 for x in body)
     rows = read_csv(out / "episodes.csv")
     assert {(x["exploration"], x["match_weights"]) for x in rows} == {
-        (e, w) for e in ("cavr", "coverage") for w in ("uniform", "visual", "geometric", "both")}
+        ("semantic", w) for w in ("uniform", "visual", "geometric", "both")}
+    assert all(float(x["steps_walkthrough"]) > 0 for x in rows)
+    config = json.loads((out / "config.json").read_text())
+    assert config["exploration"] == ["semantic"] and config["semantic_model"] is None
 
 
 def test_sweep_and_ablate_bad_input(tmp_path):
     out = str(tmp_path / "x")
-    for args, needle in ((["--param", "speed", "--values", "1"], "Unknown parameter 'speed'"),
-                         (["--param", "epsilon_d", "--values", "1,far"], "needs a number"),
-                         (["--param", "epsilon_d", "--values", "1,1"], "twice"),
-                         (["--param", "epsilon_d", "--values", "-1"], "must be > 0"),
-                         (["--param", "match_weights", "--values", "both,shiny"], "one of"),
-                         (["--param", "epsilon_d", "--values", "1", "--agent", "null"], "null")):
-        r = cli("sweep", *args, "--out", out)
-        assert one_sentence(r) and needle in r.stderr, (args, r.stderr)
-    r = cli("ablate", "--set", "match_weights=visual", "--out", out)
-    assert one_sentence(r) and "conflicts" in r.stderr
-    r = cli("eval", "--dataset", "mrmir", "--set", "resolution=0", "--out", out)
-    assert one_sentence(r) and "positive" in r.stderr
+    cases = [(["sweep", *args, "--out", out], needle) for args, needle in (
+        (["--param", "speed", "--values", "1"], "Unknown parameter 'speed'"),
+        (["--param", "epsilon_d", "--values", "1,far"], "needs a number"),
+        (["--param", "epsilon_d", "--values", "1,1"], "twice"),
+        (["--param", "epsilon_d", "--values", "-1"], "must be > 0"),
+        (["--param", "match_weights", "--values", "both,shiny"], "one of"),
+        (["--param", "epsilon_d", "--values", "1", "--agent", "null"], "null"))]
+    cases += [(["ablate", "--set", "match_weights=visual", "--out", out], "conflicts"),
+              (["ablate", "--exploration", "cavr,mass", "--out", out], "semantic"),
+              (["eval", "--dataset", "mrmir", "--set", "resolution=0", "--out", out],
+               "positive"),
+              (["eval", "--agent", "semantic", "--semantic-model", str(tmp_path / "none"),
+                "--out", out], "--semantic-model"),
+              (["eval", "--set", "visual_feature=resnet", "--out", out], "learned")]
+    for (argv, needle), r in zip(cases, cli_many(*(argv for argv, _ in cases))):
+        assert one_sentence(r) and needle in r.stderr, (argv, r.stderr)
 
 
 def test_category_labels_are_the_nearest_objects_family(roomr_small):

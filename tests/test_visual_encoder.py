@@ -18,6 +18,7 @@ from cavr_jax.visual_encoder import (
     VisualEncoderConfig,
     VisualParams,
     embed_masked,
+    encode_frames,
     init_visual_encoder,
     load_visual_encoder,
     register_learned_kind,
@@ -232,3 +233,38 @@ def test_truncated_or_foreign_checkpoints_raise_one_error(saved, tmp_path):
     shutil.copytree(saved[0], bad)
     (bad / "visual_encoder_config.json").write_text(json.dumps(TINY.to_dict() | {"widths": [4]}))
     assert "do not fit" in assert_one_sentence_error(bad)
+
+
+def test_cli_defaults_agree_with_the_trainer():
+    from eval.cli import main as M
+
+    args = M.build_parser().parse_args(["train-visual-encoder", "--out", "x"])
+    assert (args.pairs, args.epochs, args.batch_size, args.resolution) == (
+        tve.DEFAULT_PAIRS, tve.DEFAULT_EPOCHS, tve.DEFAULT_BATCH, tve.DEFAULT_VIEWS.resolution)
+
+
+def test_the_agent_takes_the_chosen_visual_feature(tmp_path, saved):
+    """`--set visual_feature=learned`: the agent's per-pixel features are the CNN's, handed
+    over as Models.visual; the default stays the HSV histogram; a missing checkpoint is one
+    sentence naming the option."""
+    import dataclasses
+
+    from cavr_jax.agent import Models
+    from eval import config as C
+    from eval import episode as EP
+    from eval.errors import UsageError
+
+    directory, params = saved
+    rgb = frames(1, 10, seed=3)[0]
+    learned = EP.EpisodeConfig(visual_feature="learned")
+    agent = learned.make_agent()
+    assert "visual" in learned.needs() and "visual" not in EP.EpisodeConfig().needs()
+    assert "visual" not in dataclasses.replace(learned, agent="null").needs()
+    _, models = C.load_models(learned, None, str(directory))
+    np.testing.assert_allclose(agent.features(rgb, models), encode_frames(params, rgb[None])[0],
+                               atol=1e-6)
+    hsv = EP.EpisodeConfig().make_agent().features(rgb, Models())
+    np.testing.assert_allclose(hsv, features.hsv_histogram(features.DEFAULT_FEATURES, rgb))
+    assert learned.diff().feat_dim == EP.EpisodeConfig().diff().feat_dim == LEARNED_DIM
+    with pytest.raises(UsageError, match="--visual-encoder"):
+        C.load_models(learned, None, str(tmp_path / "missing"))

@@ -1,7 +1,7 @@
 """Contrastive training of the learned visual extractor (``cavr_jax.visual_encoder``).
 
-    python -m train.train_visual_encoder --out DIR [--pairs N] [--epochs E] [--seed S]
-        [--batch-size B] [--resolution R] [--quiet]
+    cavr train-visual-encoder --out DIR [--pairs N] [--epochs E] [--seed S]
+        [--batch-size B] [--resolution R] [--quiet]      (or python -m train.train_visual_encoder)
 
 The pairs are rendered RGB views of library instances (``train.visual_pairs``: three
 negatives in four are look-alikes, same family and look). An object's embedding is the masked
@@ -53,7 +53,7 @@ from cavr_jax.visual_encoder import (
     init_visual_encoder,
     save_visual_encoder,
 )
-from eval.cli.args import Parser, UsageError, int_at_least
+from eval.cli.args import Parser, UsageError
 from train.metrics import accuracy_at, best_threshold, roc_auc
 from train.pairs import split_sizes
 from train.run_files import RunError, write_json
@@ -333,37 +333,7 @@ def train_and_evaluate(out_dir, pairs: int = DEFAULT_PAIRS, epochs: int = DEFAUL
     return metrics
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Returns 0 on success, 2 with one sentence on stderr for a bad value or folder."""
-    parser = Parser(prog="python -m train.train_visual_encoder",
-                    description=__doc__.splitlines()[0])
-    parser.add_argument("--out", required=True, help="run folder")
-    parser.add_argument("--pairs", type=int_at_least("--pairs", 22), default=DEFAULT_PAIRS,
-                        help=f"pairs in all, train and test 10:1 (default {DEFAULT_PAIRS})")
-    parser.add_argument("--epochs", type=int_at_least("--epochs", 1), default=DEFAULT_EPOCHS)
-    parser.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
-    parser.add_argument("--batch-size", type=int_at_least("--batch-size", 1),
-                        default=DEFAULT_BATCH)
-    parser.add_argument("--resolution", type=int_at_least("--resolution", 8),
-                        default=DEFAULT_VIEWS.resolution, help="frame side in pixels")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    try:
-        args = parser.parse_args(argv)
-        out = Path(args.out)
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"--out {out} exists and is not a folder.")
-        n_train = split_sizes(args.pairs)[0]
-        if args.batch_size > n_train:
-            raise UsageError(f"--batch-size {args.batch_size} exceeds the {n_train} training "
-                             f"pairs of --pairs {args.pairs}.")
-        views = dataclasses.replace(DEFAULT_VIEWS, resolution=args.resolution)
-        metrics = train_and_evaluate(out, args.pairs, args.epochs, args.seed, args.batch_size,
-                                     progress=not args.quiet, views=views)
-    except (UsageError, RunError, VisualEncoderCheckpointError) as err:
-        print(f"train_visual_encoder: {err}", file=sys.stderr)
-        return 2
-    except SystemExit as done:  # --help
-        return int(done.code or 0)
+def _print_metrics(metrics: dict, out) -> None:
     hsv = metrics["hsv_baseline"]
     print(f"test pairs {metrics['test_pairs']}:          AUC   look-alike  other   accuracy")
     print(f"  learned_cnn                {metrics['test_auc']:.4f}  "
@@ -372,7 +342,40 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  hsv_hist                   {hsv['auc']:.4f}  {hsv['auc_lookalike_negatives']:.4f}"
           f"      {hsv['auc_other_negatives']:.4f}  {hsv['accuracy']:.4f}")
     print(f"wrote {out}")
+
+
+def run(args) -> int:
+    """``cavr train-visual-encoder`` from parsed arguments (``eval.cli.main``): trains the run
+    and prints its test figures beside the HSV feature's; UsageError / RunError for a bad
+    value or folder."""
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} exists and is not a folder.")
+    n_train = split_sizes(args.pairs)[0]
+    if args.batch_size > n_train:
+        raise UsageError(f"--batch-size {args.batch_size} exceeds the {n_train} training "
+                         f"pairs of --pairs {args.pairs}.")
+    views = dataclasses.replace(DEFAULT_VIEWS, resolution=args.resolution)
+    metrics = train_and_evaluate(out, args.pairs, args.epochs, args.seed, args.batch_size,
+                                 progress=not args.quiet, views=views)
+    _print_metrics(metrics, out)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Returns 0 on success, 2 with one sentence on stderr for a bad value or folder."""
+    parser = Parser(prog="python -m train.train_visual_encoder",
+                    description=__doc__.splitlines()[0])
+    from eval.cli.main import visual_encoder_args
+
+    visual_encoder_args(parser)
+    try:
+        return run(parser.parse_args(argv))
+    except (UsageError, RunError, VisualEncoderCheckpointError) as err:
+        print(f"train_visual_encoder: {err}", file=sys.stderr)
+        return 2
+    except SystemExit as done:  # --help
+        return int(done.code or 0)
 
 
 if __name__ == "__main__":

@@ -72,14 +72,12 @@ def setup(a):
                          f"{', '.join(EP.AGENTS)}.")
     params_over, static_over = C.parse_sets(a.set)
     cfg = C.episode_config(a.agent, "roomr", a.preset, static_over, a.level)
-    enc = None
-    if C.needs_encoder(a.agent):
-        from cavr_jax.encoder_io import EncoderCheckpointError
-        try:
-            _, enc = C.load_encoder_params(a.encoder)
-        except (EncoderCheckpointError, OSError) as err:
-            raise UsageError(f"--encoder '{a.encoder}' cannot be loaded: {err}") from None
-    if enc is None:
+    from cavr_jax.encoder_io import EncoderCheckpointError
+    try:
+        _, enc = C.load_models(cfg, a.encoder)
+    except (EncoderCheckpointError, OSError) as err:
+        raise UsageError(f"--encoder '{a.encoder}' cannot be loaded: {err}") from None
+    if enc.geometric is None:
         cfg = dataclasses.replace(cfg, use_encoder=False)
     try:
         arrays, _ = get_dataset("roomr", a.split, a.episodes, a.seed, a.data, a.level)

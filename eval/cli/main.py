@@ -21,6 +21,8 @@ from eval.cli.bench_args import ENCODER_BATCH, add_bench
 from envs.levels import LEVELS
 
 TRAIN_EPOCHS = 100  # train.train_encoder.DEFAULT_EPOCHS (tests/test_train.py checks they agree)
+# train.train_visual_encoder's defaults (tests/test_visual_encoder.py checks they agree)
+VISUAL_PAIRS, VISUAL_EPOCHS = 8800, 5
 
 
 def _add_dataset_args(p, episodes_default=None):
@@ -52,6 +54,11 @@ def _add_eval_args(e, out_default, agent=True):
                    "resolution=32)")
     e.add_argument("--encoder", default=None, help="encoder checkpoint (run folder or "
                    "checkpoint folder from train-encoder; default: the shipped one)")
+    e.add_argument("--visual-encoder", default=None, help="visual encoder checkpoint for "
+                   "--set visual_feature=learned (from train-visual-encoder; default: the "
+                   "shipped one)")
+    e.add_argument("--semantic-model", default=None, help="semantic search network for "
+                   "--agent semantic (from train-semantic; default: the shipped one)")
     e.add_argument("--out", default=out_default, help="run folder (default %(default)s)")
     e.add_argument("--data", default=None, help="read this dataset folder instead of generating")
     e.add_argument("--devices", type=positive_int("--devices"), default=None,
@@ -109,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("ablate", help="exploration x matching-weight ablation (the paper's "
                        "Table 3) on the same episodes; ablation.md")
     _add_eval_args(b, "runs/ablate", agent=False)
+    b.add_argument("--exploration", default="cavr,coverage,semantic",
+                   help="comma-separated walkthrough policies, rows of the table: cavr "
+                   "(closer-aligned-retrace), coverage, semantic (default all three)")
     _leaf(b, "eval.jobs.ablate:run")
 
     v = sub.add_parser("visualize", help="figures and a video of one episode (walkthrough "
@@ -122,6 +132,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="agent parameter or episode setting, as in cavr eval")
     v.add_argument("--encoder", default=None, help="encoder checkpoint (default: shipped)")
+    v.add_argument("--visual-encoder", default=None, help="visual encoder checkpoint for "
+                   "--set visual_feature=learned (default: the shipped one)")
+    v.add_argument("--semantic-model", default=None, help="semantic search network for "
+                   "--agent semantic (default: the shipped one)")
     v.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     v.add_argument("--data", default=None, help="read this dataset folder instead of generating")
     v.add_argument("--level", default="standard", choices=LEVELS, help="generator level "
@@ -172,8 +186,54 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="no progress bars")
     _leaf(t, "train.train_encoder:run")
 
+    tv = sub.add_parser("train-visual-encoder", help="train the learned visual feature (a small "
+                        "CNN) on contrastive rendered-view pairs",
+                        description="Train the learned per-pixel visual feature "
+                        "(--set visual_feature=learned) on contrastive rendered-view pairs; "
+                        "reports its test AUC beside the HSV histogram's.")
+    visual_encoder_args(tv)
+    _leaf(tv, "train.train_visual_encoder:run")
+
+    ts = sub.add_parser("train-semantic", help="train the semantic search prior (--agent "
+                        "semantic) on walkthrough maps of the training rooms",
+                        description="Train the semantic search prior (after MaSS) on maps "
+                        "recorded along coverage walkthroughs of the train split.")
+    ts.add_argument("--out", required=True, help="run folder")
+    ts.add_argument("--dataset", default="roomr", help="task family: roomr or mrmir "
+                    "(default roomr)")
+    ts.add_argument("--level", default="standard", choices=LEVELS, help="generator level "
+                    "(default standard)")
+    ts.add_argument("--episodes", type=int_at_least("--episodes", 8), default=96,
+                    help="training-split rooms walked (one in eight held out; default 96)")
+    ts.add_argument("--preset", default="quick", choices=("quick", "full"),
+                    help="walkthrough length and frame size (default quick)")
+    ts.add_argument("--snapshots", type=int_at_least("--snapshots", 1), default=8,
+                    help="maps kept per walkthrough, evenly spaced (default 8)")
+    ts.add_argument("--epochs", type=int_at_least("--epochs", 1), default=30,
+                    help="epochs (default 30)")
+    ts.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
+    ts.add_argument("--data", default=None, help="a train-split dataset folder instead of "
+                    "generating")
+    ts.add_argument("--quiet", action="store_true", help="no progress bars")
+    _leaf(ts, "train.train_semantic:run")
+
     add_bench(sub, _leaf)
     return parser
+
+
+def visual_encoder_args(p) -> None:
+    """train-visual-encoder's options (also `python -m train.train_visual_encoder`'s)."""
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--pairs", type=int_at_least("--pairs", 22), default=VISUAL_PAIRS,
+                   help=f"pairs in all, train and test 10:1 (default {VISUAL_PAIRS})")
+    p.add_argument("--epochs", type=int_at_least("--epochs", 1), default=VISUAL_EPOCHS,
+                   help=f"epochs (default {VISUAL_EPOCHS})")
+    p.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
+    p.add_argument("--batch-size", type=int_at_least("--batch-size", 1), default=64,
+                   help="pairs per step (default 64)")
+    p.add_argument("--resolution", type=int_at_least("--resolution", 8), default=32,
+                   help="frame side in pixels (default 32)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def enable_compile_cache() -> None:

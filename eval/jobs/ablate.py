@@ -1,7 +1,7 @@
 """`cavr ablate`: the paper's Table 3 on the same episodes.
 
-Exploration {closer-aligned-retrace (`cavr`), coverage} x matching weights {uniform, visual,
-geometric, both}. The weight mode is a traced parameter (`match_weights`), so each exploration
+Exploration {closer-aligned-retrace (`cavr`), coverage, semantic search} (`--exploration`,
+all three by default) x matching weights {uniform, visual, geometric, both}. The weight mode is a traced parameter (`match_weights`), so each exploration
 policy is one compiled program vmapped over the four modes (`eval.jobs.sweep`). Writes
 `episodes.csv` (one row per exploration, weights and episode), `ablation.csv`, `ablation.md`
 (a Markdown table of means with 95% confidence intervals) and `metrics.json`. Resumable.
@@ -24,7 +24,7 @@ from eval.errors import UsageError
 from eval.jobs.files import write_bytes_atomic, write_json_atomic
 from eval.jobs.runner import collect_rows, run_batches, write_csv_atomic
 
-EXPLORATION = {"cavr": "closer-aligned-retrace", "coverage": "coverage"}
+EXPLORATION = {"cavr": "closer-aligned-retrace", "coverage": "coverage", "semantic": "semantic"}
 WEIGHTS = tuple(range(len(EP.MATCH_MODES)))
 
 
@@ -49,13 +49,19 @@ def run(args) -> int:
     if any(s.split("=", 1)[0] == "match_weights" for s in args.set):
         raise UsageError("--set match_weights conflicts with the ablation, which runs every "
                          "matching-weight mode.")
-    args.agent = "cavr"
-    cfg, params, arrays, n, enc_cfg, enc_params, mesh = EV.prepare(
-        args, "ablate", extra={"exploration": list(EXPLORATION), "matching": EP.MATCH_MODES})
+    rows_of = [e.strip() for e in args.exploration.split(",") if e.strip()]
+    bad = [e for e in rows_of if e not in EXPLORATION]
+    if bad or not rows_of or len(set(rows_of)) != len(rows_of):
+        raise UsageError(f"--exploration must be distinct names among {', '.join(EXPLORATION)}, "
+                         f"got '{args.exploration}'.")
+    # the semantic row's network is loaded with the others (prepare), before anything runs
+    args.agent = "semantic" if "semantic" in rows_of else "cavr"
+    cfg, params, arrays, n, enc_cfg, models, mesh = EV.prepare(
+        args, "ablate", extra={"exploration": rows_of, "matching": EP.MATCH_MODES})
     pv = EP.sweep_points(params, "match_weights", list(WEIGHTS))
     part_dir = os.path.join(args.out, "partial")
     timings = {}
-    for agent in EXPLORATION:
+    for agent in rows_of:
         acfg = dataclasses.replace(cfg, agent=agent)
         rows_fn = functools.partial(SW.sweep_rows, arrays, "match_weights", list(WEIGHTS))
 
@@ -63,11 +69,11 @@ def run(args) -> int:
             return [dict(r, exploration=agent) for r in rows_fn(rows, out)]
 
         prog = SW.packed_sweep_program(acfg, mesh)
-        timings[agent] = run_batches(prog, pv, arrays, n, args.batch, args.seed, enc_params,
+        timings[agent] = run_batches(prog, pv, arrays, n, args.batch, args.seed, models,
                                      part_dir, tagged, desc=f"ablate {EXPLORATION[agent]}",
                                      name=agent, place=sharding.placer(mesh))
     rows, table = [], []
-    for agent in EXPLORATION:
+    for agent in rows_of:
         mine = collect_rows(part_dir, name=agent)
         rows += sorted(mine, key=lambda r: (r["match_weights"], r["episode_id"]))
         for w in WEIGHTS:

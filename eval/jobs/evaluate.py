@@ -31,7 +31,8 @@ from eval.scale import multihost, sharding
 def prepare(args, command: str, extra: dict | None = None):
     """Checks the request, claims the run folder and loads data and encoder.
 
-    Returns (cfg, params, arrays, n, enc_cfg, enc_params, mesh); `mesh` is the `rooms` mesh
+    Returns (cfg, params, arrays, n, enc_cfg, models, mesh): `models` the learned parts
+    (`cavr_jax.agent.Models`, `eval.config.load_models`); `mesh` is the `rooms` mesh
     the batches are sharded over (`sharding.batch_mesh`, which checks --devices and --batch)."""
     from envs.dataset import check_request
 
@@ -41,9 +42,8 @@ def prepare(args, command: str, extra: dict | None = None):
     cfg = C.episode_config(args.agent, args.dataset, args.preset, static_over, args.level)
     mesh = sharding.batch_mesh(args.batch, args.devices)
     memory.check_fits(cfg, args.batch // mesh.devices.size)  # before any data or compile
-    enc_cfg, enc_params = (None, None)
-    if C.needs_encoder(args.agent):
-        enc_cfg, enc_params = C.load_encoder_params(args.encoder)
+    enc_cfg, models = C.load_models(cfg, args.encoder, getattr(args, "visual_encoder", None),
+                                    getattr(args, "semantic_model", None))
     # the cheap checks above come before a dataset may be generated, and every check before
     # the folder is claimed: a mistyped option leaves no config.json behind that would
     # refuse the corrected command as a different run
@@ -57,22 +57,34 @@ def prepare(args, command: str, extra: dict | None = None):
               "split": args.split,
               "episodes": args.episodes, "seed": args.seed, "agent": args.agent,
               "data": args.data, "batch": args.batch, "encoder": args.encoder,
+              **_model_paths(args, cfg),
               "params": params_over, "episode_config": dataclasses.asdict(cfg),
               **(extra or {})}
     claim_run_folder(args.out, config)
     n = args.episodes or manifest["num_episodes"]
-    if enc_params is None:
+    if models.geometric is None:
         cfg = dataclasses.replace(cfg, use_encoder=False)
-    return cfg, C.make_params(params_over), arrays, n, enc_cfg, enc_params, mesh
+    return cfg, C.make_params(params_over), arrays, n, enc_cfg, models, mesh
+
+
+def _model_paths(args, cfg) -> dict:
+    """The learned parts' checkpoint paths for config.json (only those the run uses: a run
+    folder of the HSV feature keeps the config it had before these options existed)."""
+    needs, out = cfg.needs(), {}
+    if "visual" in needs:
+        out["visual_encoder"] = getattr(args, "visual_encoder", None)
+    if "semantic" in needs:
+        out["semantic_model"] = getattr(args, "semantic_model", None)
+    return out
 
 
 def run(args) -> int:
-    cfg, params, arrays, n, enc_cfg, enc_params, mesh = prepare(args, "eval")
+    cfg, params, arrays, n, enc_cfg, models, mesh = prepare(args, "eval")
     part_dir = os.path.join(args.out, "partial")
     program = sharding.on_mesh(EP.episode_program(cfg), mesh)  # no collectives
     pidx, pcount = multihost.initialize_from_env()
     num_batches = len(batches_of(n, args.batch))
-    timing = run_batches(program, params, arrays, n, args.batch, args.seed, enc_params,
+    timing = run_batches(program, params, arrays, n, args.batch, args.seed, models,
                          part_dir, functools.partial(R.episode_rows, arrays),
                          desc=f"eval {args.agent}", place=sharding.placer(mesh),
                          batch_ids=multihost.host_batches(num_batches, pidx, pcount))

@@ -87,9 +87,9 @@ def _compile(program, inputs, desc: str):
 
 
 def run_batches(program: Callable, params, arrays: dict, n: int, batch: int, seed: int,
-                enc_params, part_dir: str, rows_fn: Callable, desc: str, name: str = "batch",
+                models, part_dir: str, rows_fn: Callable, desc: str, name: str = "batch",
                 place: Callable | None = None, batch_ids=None) -> dict:
-    """Runs `program(params, tasks, enc_params, keys)` over dataset rows 0..n-1 in batches.
+    """Runs `program(params, tasks, models, keys)` over dataset rows 0..n-1 in batches.
 
     Every batch has the same shape (the last one is padded with its final row, whose results
     are dropped), so the program compiles once. `rows_fn(rows, out)` turns a batch's outputs
@@ -111,7 +111,7 @@ def run_batches(program: Callable, params, arrays: dict, n: int, batch: int, see
         pad = rows + [rows[-1]] * (batch - len(rows))  # one shape for every batch
         tasks = E.tasks_from_dataset(arrays, pad)
         keys = episode_keys(seed, arrays["episode_id"][pad])
-        inputs = place((params, tasks, enc_params, keys))
+        inputs = place((params, tasks, models, keys))
         if compiled is None:
             t0 = time.perf_counter()
             compiled = _compile(program, inputs, desc) if hasattr(program, "lower") else program

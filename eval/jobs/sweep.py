@@ -120,12 +120,12 @@ def run(args) -> int:
     if any(s.split("=", 1)[0] == args.param for s in args.set):
         raise UsageError(f"--set {args.param} conflicts with --param {args.param}; give it in "
                          "--values only.")
-    cfg, params, arrays, n, enc_cfg, enc_params, mesh = EV.prepare(
+    cfg, params, arrays, n, enc_cfg, models, mesh = EV.prepare(
         args, "sweep", extra={"param": args.param, "values": values})
     pv = EP.sweep_points(params, args.param, values)
     part_dir = os.path.join(args.out, "partial")
     timing = run_batches(packed_sweep_program(cfg, mesh), pv, arrays, n,
-                         args.batch, args.seed, enc_params, part_dir,
+                         args.batch, args.seed, models, part_dir,
                          functools.partial(sweep_rows, arrays, args.param, values),
                          desc=f"sweep {args.param} x{len(values)}", place=sharding.placer(mesh))
     rows = sorted(collect_rows(part_dir), key=lambda r: (values.index(r[args.param]),

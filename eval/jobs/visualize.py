@@ -308,17 +308,15 @@ def run(args) -> int:
     print(f"visualize: {args.agent} agent, {args.dataset}/{args.split} episode {args.episode}",
           flush=True)
     task, key = _load_task(args)
-    enc_params = None
-    if args.agent in ("cavr", "coverage", "category"):
-        _, enc_params = C.load_encoder_params(args.encoder)
-    if enc_params is None:
+    _, models = C.load_models(cfg, args.encoder, args.visual_encoder, args.semantic_model)
+    if models.geometric is None:
         cfg = dataclasses.replace(cfg, use_encoder=False)
     import jax
 
     print("visualize: compiling and running the recorded episode program (about a minute "
           "on a CPU) ...", flush=True)
     t0 = time.perf_counter()
-    out, trace = EP.record_program(cfg)(C.make_params(params_over), task, enc_params, key)
+    out, trace = EP.record_program(cfg)(C.make_params(params_over), task, models, key)
     out, trace = jax.device_get(jax.block_until_ready((out, trace)))
     trace = jax.tree.map(np.asarray, trace)
     print(f"visualize: episode ran in {time.perf_counter() - t0:.1f} s (success "
