@@ -146,9 +146,19 @@ def load_models(cfg: EP.EpisodeConfig, encoder=None, visual_encoder=None, semant
     return enc_cfg, Models(geometric, visual, semantic)
 
 
+def default_render_kernel() -> str:
+    """The frame kernel a run gets unless `--set render_kernel=...` says otherwise: the
+    whole-frame Pallas kernel on a GPU (2x the scan's frames/s on an H100, docs/PERFORMANCE.md),
+    the scan elsewhere (the Pallas kernels only run interpreted on a CPU)."""
+    import jax
+
+    return "pallas-shade" if jax.default_backend() == "gpu" else "scan"
+
+
 def episode_config(agent: str, dataset: str, preset: str, static_over: dict,
                    level: str = "standard") -> EP.EpisodeConfig:
     static = dict(PRESETS[(dataset, preset)], **static_over)
+    static.setdefault("render_kernel", default_render_kernel())
     cfg = EP.EpisodeConfig(agent=agent, family=dataset, level=level)
     try:
         return dataclasses.replace(cfg, **static)

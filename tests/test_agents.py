@@ -21,7 +21,8 @@ DOC = pathlib.Path(__file__).resolve().parent.parent / "docs" / "AGENTS.md"
 def test_every_agent_has_the_phases_and_known_needs():
     from cavr_jax.agent import AgentConfig
 
-    assert set(AGENTS) == {"cavr", "coverage", "category", "oracle", "null"}
+    assert set(AGENTS) == {"cavr", "coverage", "semantic", "category", "oracle", "null"}
+    assert AGENTS["semantic"].needs == ("encoder", "semantic")
     for name, spec in AGENTS.items():
         agent = spec.build(AgentConfig())
         assert all(callable(getattr(agent, p, None)) for p in PHASES), name

@@ -170,3 +170,16 @@ def test_resume_removes_temporary_files_of_a_killed_writer(tmp_path):
     claim_run_folder(str(out), config)  # the rerun with the same config
     assert not any(p.exists() for p in stale)
     assert all(p.exists() for p in kept)
+
+
+def test_the_render_kernel_default_follows_the_backend(monkeypatch):
+    """The whole-frame Pallas kernel on a GPU, the scan on a CPU; `--set` overrides both."""
+    import jax
+
+    from eval import config as C
+
+    assert C.episode_config("cavr", "roomr", "quick", {}).render_kernel == "scan"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert C.episode_config("cavr", "roomr", "full", {}).render_kernel == "pallas-shade"
+    assert C.episode_config("cavr", "roomr", "full", {"render_kernel": "scan"}).render_kernel \
+        == "scan"

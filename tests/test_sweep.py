@@ -114,3 +114,30 @@ def test_category_labels_are_the_nearest_objects_family(roomr_small):
     off = np.asarray(EP.category_labels(cfg, task, cent, jnp.zeros(cent.shape[0], bool),
                                         task.goal_qpos, 0.0, key))
     assert np.all(off == -1)
+
+
+def test_overlay_draws_sweeps_of_one_parameter(tmp_path, capsys):
+    from eval.jobs import overlay
+
+    head = "depth_noise,episodes,success,success_ci68_low,success_ci68_high\n"
+    for name, rows in (("a", ["0,4,0.5,0.4,0.6", "1,4,0.25,0.1,0.4"]),
+                       ("b", ["0,4,0.75,0.6,0.9", "1,4,0.5,0.4,0.6"])):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "sweep.csv").write_text(head + "\n".join(rows) + "\n")
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "sweep.csv").write_text(head.replace("depth_noise", "move_noise")
+                                              + "0,4,0.5,0.4,0.6\n")
+    out = tmp_path / "fig.png"
+    assert overlay.main(["--sweep", f"cavr={tmp_path / 'a'}", "--sweep", f"cov={tmp_path / 'b'}",
+                         "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 5000
+    capsys.readouterr()
+    for argv, needle in ((["--sweep", f"x={tmp_path / 'a'}", "--sweep", f"y={tmp_path / 'c'}"],
+                          "different parameters"),
+                         (["--sweep", f"x={tmp_path / 'none'}"], "holds no sweep.csv"),
+                         (["--sweep", str(tmp_path / "a")], "LABEL=FOLDER"),
+                         (["--sweep", f"x={tmp_path / 'a'}", "--metric", "speed"], "speed")):
+        assert overlay.main([*argv, "--out", str(tmp_path / "bad.png")]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1, err
+    assert not (tmp_path / "bad.png").exists()
