@@ -18,11 +18,12 @@ def _bench(tmp_path, *args):
 
 
 def test_bench_render_and_step_write_json(tmp_path):
-    rec = _bench(tmp_path, "render", "--batch", "2", "--resolution", "8", "--reps", "1",
-                 "--chunks", "4", "--phases")
+    rec = _bench(tmp_path, "render", "--batch", "2", "--resolution", "8", "--reps", "1")
     assert rec["fast_fps"] > 0 and rec["ref_fps"] > 0 and rec["ratio"] > 0
     assert rec["batch"] == 2 and rec["resolution"] == 8 and "device" in rec
-    assert set(rec["fast"]) == {"4", "4+cap"} and len(rec["capacity"]) == 4
+    assert set(rec["fast"]) == {"1", "1+cap"} and len(rec["capacity"]) == 4
+    rec = _bench(tmp_path, "render", "--batch", "2", "--resolution", "8", "--reps", "1",
+                 "--chunks", "4", "--phases")
     assert set(rec["phases"]) == {"search", "render"} and rec["chunk"] == 4
     assert rec["phases"]["render"]["flops"] > rec["phases"]["search"]["flops"] > 0
     assert abs(rec["share"]["search"] + rec["share"]["shading"] - 1.0) < 1e-9

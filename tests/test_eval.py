@@ -54,19 +54,19 @@ def test_main_job_quick_default_solves_some_episodes(tmp_path):
 
 def test_resume_and_config_mismatch(tmp_path):
     out = tmp_path / "null"
-    args = ("--agent", "null", "--episodes", "12", "--batch", "4", "--out", str(out))
-    assert _eval(*args).returncode == 0
+    args = ("eval", "--agent", "null", "--episodes", "12", "--batch", "4", "--out", str(out))
+    assert cli_many(args)[0].returncode == 0
     first = (out / "episodes.csv").read_text()
     # a run killed after two of its three batches: the last batch and the results are gone
     os.remove(out / "partial" / "batch_00002.json")
     os.remove(out / "episodes.csv")
     os.remove(out / "metrics.json")
-    r = _eval(*args)
+    r, bad = cli_many(args, ("eval", "--agent", "null", "--episodes", "6", "--batch", "4",
+                             "--out", str(out)))
     assert r.returncode == 0, r.stderr
     assert (out / "episodes.csv").read_text() == first  # nothing lost, nothing twice
     rows = _csv(out / "episodes.csv")
     assert [int(x["episode_id"]) for x in rows] == list(range(12))
-    bad = _eval("--agent", "null", "--episodes", "6", "--batch", "4", "--out", str(out))
     assert bad.returncode == 2 and "different config" in bad.stderr
     assert (out / "episodes.csv").read_text() == first  # nothing overwritten
 

@@ -142,6 +142,41 @@ def test_null_agent_sharded_and_bad_device_counts(tmp_path, env4):
         assert len(line) == 1 and line[0].count(". ") == 0 and line[0].endswith(".")
 
 
+def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, tiny_runs):
+    """`cavr sweep`: 4 values of 1 room in one vmapped program (every parameter is traced, so
+    sweeping epsilon_d or match_weights is one compiled program); its summary is the mean of
+    its rows, and the value 1.5 (the default) gives what `cavr eval` gave on that episode (the
+    first row of the 4-room run above)."""
+    sw = tmp_path / "sweep"
+    values = ("1", "1.5", "3", "5")
+    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "sweep", "--param", "epsilon_d",
+                        "--values", ",".join(values), "--episodes", "1", "--batch", "1",
+                        *TINY_STAGES, "--out", str(sw)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    summary = read_csv(sw / "sweep.csv")
+    assert [row["epsilon_d"] for row in summary] == list(values)
+    rows = read_csv(sw / "sweep_episodes.csv")
+    assert len(rows) == 4 and (sw / "sweep.png").stat().st_size > 10_000
+    metrics = json.loads((sw / "metrics.json").read_text())
+    for v in values:
+        sel = [x for x in rows if float(x["epsilon_d"]) == float(v)]
+        mean = sum(float(x["success"]) for x in sel) / len(sel)
+        assert abs(metrics["sweep/by_value"][v]["unshuffle/success"]["mean"] - mean) < 1e-9
+        assert abs(float(next(s for s in summary if s["epsilon_d"] == v)["success"]) - mean) < 1e-9
+    ev = read_csv(tiny_runs[0] / "episodes.csv")[:1]
+    sel = [x for x in rows if float(x["epsilon_d"]) == 1.5]
+    assert len(ev) == len(sel) == 1
+    for a, b in zip(ev, sel):
+        assert a["episode_id"] == b["episode_id"]
+        for k in ("success", "fixed_strict", "steps_walkthrough", "matches"):
+            assert float(a[k]) == float(b[k]), k
+        for k in ("energy_remaining", "coverage", "objects_seen_close"):
+            assert abs(float(a[k]) - float(b[k])) < 1e-4, k
+    # another value is another walk: the smallest epsilon_d walks at least as long
+    steps = {float(x["epsilon_d"]): float(x["steps_walkthrough"]) for x in rows}
+    assert steps[1.0] >= steps[5.0]
+
+
 NOISY = ["--set", "depth_noise=1.5", "--set", "depth_dropout=0.5", "--set", "rgb_noise=0.03",
          "--set", "exposure_change=0.2", "--set", "pose_drift=0.005", "--set",
          "heading_drift=0.5", "--set", "move_noise=0.02"]

@@ -1,8 +1,7 @@
-"""`cavr sweep`, `cavr ablate` and their bad input, the category baseline (tiny stages)."""
+"""`cavr ablate`, sweep and ablate bad input, the overlay figure, the category baseline (tiny
+stages)."""
 
 import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -11,50 +10,15 @@ import numpy as np
 from cli_helpers import TINY, cli, cli_many, one_sentence, read_csv
 
 
-def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, env4):
-    sw = tmp_path / "sweep"
-    # 4 values of 1 room: the program of the ablation's closer-aligned-retrace rows (every
-    # parameter is traced, so sweeping epsilon_d or match_weights is one compiled program,
-    # served to whichever test runs second by the session's compilation cache)
-    values = ("1", "1.5", "3", "5")
-    r = cli("sweep", "--param", "epsilon_d", "--values", ",".join(values), "--episodes", "1",
-             "--batch", "1", *TINY, "--out", str(sw))
-    assert r.returncode == 0, r.stderr
-    summary = read_csv(sw / "sweep.csv")
-    assert [row["epsilon_d"] for row in summary] == list(values)
-    rows = read_csv(sw / "sweep_episodes.csv")
-    assert len(rows) == 4 and (sw / "sweep.png").stat().st_size > 10_000
-    metrics = json.loads((sw / "metrics.json").read_text())
-    for v in values:
-        sel = [x for x in rows if float(x["epsilon_d"]) == float(v)]
-        mean = np.mean([float(x["success"]) for x in sel])
-        assert abs(metrics["sweep/by_value"][v]["unshuffle/success"]["mean"] - mean) < 1e-9
-        assert abs(float(next(s for s in summary if s["epsilon_d"] == v)["success"]) - mean) < 1e-9
-    # The value axis is vmapped inside the one program: value 3 gives what `cavr eval` gives.
-    # (Same seed twice, identical episodes.csv: test_sharding's 1- and 4-device runs.) The
-    # eval is test_sharding's 4-room, 1-device program (epsilon_d is traced), loaded from the
-    # session's compilation cache; its first row is the sweep's episode.
-    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "eval", "--set", "epsilon_d=3",
-                        "--episodes", "4", "--batch", "4", "--devices", "1", *TINY,
-                        "--out", str(tmp_path / "eval_a")], capture_output=True, text=True,
-                       env=env4)
-    assert r.returncode == 0, r.stderr
-    ev = read_csv(tmp_path / "eval_a" / "episodes.csv")[:1]
-    sel = [x for x in rows if float(x["epsilon_d"]) == 3.0]
-    assert len(ev) == len(sel) == 1
-    for a, b in zip(ev, sel):
-        assert a["episode_id"] == b["episode_id"]
-        for k in ("success", "fixed_strict", "steps_walkthrough", "matches"):
-            assert float(a[k]) == float(b[k]), k
-        for k in ("energy_remaining", "coverage", "objects_seen_close"):
-            assert abs(float(a[k]) - float(b[k])) < 1e-4, k
+# `cavr sweep` against `cavr eval` on the same episode is in tests/test_sharding.py, beside the
+# 4-room evaluation it compares with.
 
 
 def test_ablation_table_has_every_cell(tmp_path):
     """The semantic exploration row with the shipped semantic network, under the four
     matching weights: one sweep program over the weight modes (the closer-aligned-retrace
     and coverage rows are the same program with another walk, tested in
-    tests/test_walkthrough.py and by the sweep above)."""
+    tests/test_walkthrough.py and by the sweep of tests/test_sharding.py)."""
     out = tmp_path / "ablate"
     r = cli("ablate", "--exploration", "semantic", "--episodes", "1", "--batch", "1", *TINY,
             "--out", str(out))
