@@ -122,10 +122,16 @@ def _loss(weights, config, x, y, pos_weight):
     return jnp.sum(w * optax.sigmoid_binary_cross_entropy(logits, target)) / jnp.sum(w)
 
 
+@jax.jit
+def _probabilities(params: SM.SemanticParams, x):
+    return jax.nn.sigmoid(SM.object_logits(params, x))
+
+
 def scores(params: SM.SemanticParams, x: np.ndarray) -> np.ndarray:
-    """The network's probabilities of block maps (N, Lx, Ly, C) -> (N, Lx, Ly)."""
-    fn = jax.jit(lambda p, v: jax.nn.sigmoid(SM.object_logits(p, v)))
-    return np.concatenate([np.asarray(fn(params, x[i:i + 64])) for i in range(0, len(x), 64)])
+    """The network's probabilities of block maps (N, Lx, Ly, C) -> (N, Lx, Ly) (one jitted
+    function for every call: each epoch's evaluation reuses its compile)."""
+    return np.concatenate([np.asarray(_probabilities(params, x[i:i + 64]))
+                           for i in range(0, len(x), 64)])
 
 
 def near_obstacle(x: np.ndarray) -> np.ndarray:
