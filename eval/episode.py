@@ -284,8 +284,8 @@ def plan_inputs(cfg: EpisodeConfig, params: Params, task: E.Task, models: AG.Mod
                          _oracle_goals(cfg, task) if "truth" in needs else None)
 
 
-def _walkthrough(cfg: EpisodeConfig, agent, params: Params, task: E.Task, key, record: bool,
-                 noise_key=None, models: AG.Models = AG.Models()):
+def walkthrough_stage(cfg: EpisodeConfig, agent, params: Params, task: E.Task, key,
+                      record: bool, noise_key=None, models: AG.Models = AG.Models()):
     """The walkthrough stage: (final env state, agent state, closest distance per object,
     floor cells seen, per-step records (with `record`, static: frames and maps; a function:
     `record(info)` of the agent's step info; else None)).
@@ -345,24 +345,14 @@ def _passive_episode(cfg: EpisodeConfig, agent, params: AG.AgentParams, task: E.
             "objects_seen": none, **plan, **executor.empty_report(), **agent.report(state)}
 
 
-def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
-                record: bool = False):
-    """One episode of one room. `models`: the learned parts (`cavr_jax.agent.Models`; a bare
-    parameter tree is the geometric encoder's). Returns a dict of metrics and diagnostics
-    (scalars, the keys of `eval.results`); with `record` (static) also a dict of per-step
-    records for figures (`eval.jobs.visualize`)."""
-    models = AG.as_models(models)
+def unshuffle_stage(cfg: EpisodeConfig, agent, params: Params, task: E.Task, ag, nk: NoiseKeys,
+                    key, record: bool = False, models: AG.Models = AG.Models()):
+    """The unshuffle stage from the walkthrough's agent state `ag`: (env state, agent state,
+    odometry drift, the shuffled start's metric state, per-step records: with `record`
+    (static) a dict for figures, else the aligned-frame flags)."""
     ecfg = cfg.env()
-    agent = cfg.make_agent()
     ap = params.agent()
-    if getattr(agent, "passive", False) and not record:
-        return _passive_episode(cfg, agent, ap, task, key)
     zero3 = jnp.zeros(3, jnp.float32)
-    lay = cfg.layout()
-    key_walk, key_label = jax.random.split(key)
-    nk = noise_keys(params, key)
-    ws, ag, close, floor, walk_rec = _walkthrough(cfg, agent, params, task, key_walk, record,
-                                                  nk.walk, models)
 
     def unsh_body(carry, t):
         us, ag, drift = carry
@@ -385,10 +375,15 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
     ag = agent.start_unshuffle(ag)
     (us, ag, drift), unsh_rec = jax.lax.scan(unsh_body, per_room((us, ag, zero3), key),
                                              jnp.arange(cfg.unshuffle_steps + 1))
-    aligned = unsh_rec["aligned"] if record else unsh_rec
-    unshuffle_steps = us.steps
+    return us, ag, drift, start_state, unsh_rec
 
-    ag, plan = agent.plan(ag, ap, plan_inputs(cfg, params, task, models, key_label))
+
+def rearrange_stage(cfg: EpisodeConfig, agent, params: Params, task: E.Task, us, ag, drift,
+                    nk: NoiseKeys, key, record: bool = False):
+    """The rearrangement stage (the executor) from the unshuffle's end state `us` and the
+    planned agent state `ag`: (env state before settling, agent state, per-step records with
+    `record` (static), else None)."""
+    ecfg = cfg.env()
     nav_budget = task.fields["nav_budget"]  # per-object navigation budget of the task
     us = us.replace(done=jnp.bool_(False), steps=jnp.int32(0))
 
@@ -407,6 +402,34 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
 
     (us, ag, _), rearr_rec = jax.lax.scan(rearr_body, per_room((us, ag, drift), key),
                                           jnp.arange(cfg.rearrange_steps))
+    return us, ag, rearr_rec
+
+
+def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
+                record: bool = False):
+    """One episode of one room. `models`: the learned parts (`cavr_jax.agent.Models`; a bare
+    parameter tree is the geometric encoder's). Returns a dict of metrics and diagnostics
+    (scalars, the keys of `eval.results`); with `record` (static) also a dict of per-step
+    records for figures (`eval.jobs.visualize`)."""
+    models = AG.as_models(models)
+    ecfg = cfg.env()
+    agent = cfg.make_agent()
+    ap = params.agent()
+    if getattr(agent, "passive", False) and not record:
+        return _passive_episode(cfg, agent, ap, task, key)
+    lay = cfg.layout()
+    key_walk, key_label = jax.random.split(key)
+    nk = noise_keys(params, key)
+    ws, ag, close, floor, walk_rec = walkthrough_stage(cfg, agent, params, task, key_walk,
+                                                       record, nk.walk, models)
+
+    us, ag, drift, start_state, unsh_rec = unshuffle_stage(cfg, agent, params, task, ag, nk,
+                                                           key, record, models)
+    aligned = unsh_rec["aligned"] if record else unsh_rec
+    unshuffle_steps = us.steps
+
+    ag, plan = agent.plan(ag, ap, plan_inputs(cfg, params, task, models, key_label))
+    us, ag, rearr_rec = rearrange_stage(cfg, agent, params, task, us, ag, drift, nk, key, record)
     rearrange_steps = us.steps
     us = E.settle_state(ecfg, us, cfg.settle_steps)
 
@@ -448,8 +471,8 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
 def run_walkthrough(cfg: EpisodeConfig, params: Params, task: E.Task, key, models=None):
     """The walkthrough stage alone (for exploration studies): ground-truth diagnostics."""
     agent = cfg.make_agent()
-    ws, _, close, floor, _ = _walkthrough(cfg, agent, params, task, key, False,
-                                          models=AG.as_models(models))
+    ws, _, close, floor, _ = walkthrough_stage(cfg, agent, params, task, key, False,
+                                               models=AG.as_models(models))
     valid = task.fields["obj_valid"]
     seen = jnp.isfinite(close) & valid
     return {"objects_seen_close": jnp.sum(valid & (close <= params.epsilon_d)),
@@ -464,8 +487,8 @@ def walkthrough_records(cfg: EpisodeConfig, params: Params, task: E.Task, key, r
     """`record_fn(info)` at every walkthrough step (`info`: the agent's step info, e.g. its
     maps), stacked over the `walk_steps + 1` steps (for training on walkthroughs)."""
     agent = cfg.make_agent()
-    return _walkthrough(cfg, agent, params, task, key, record_fn,
-                        models=AG.as_models(models))[4]
+    return walkthrough_stage(cfg, agent, params, task, key, record_fn,
+                             models=AG.as_models(models))[4]
 
 
 @functools.lru_cache(maxsize=None)

@@ -8,6 +8,7 @@ runs) takes the parsed arguments:
     episode   eval.bench.episode:run       episodes/s of the episode program per device count
     sweep     eval.bench.episode:run       values x episodes/s of the sweep program
     compile   eval.bench.compile:run       trace / lower / compile seconds of the episode program
+    stages    eval.bench.stages:run        seconds of each stage of the episode program apart
     matching  eval.bench.matching:run      the matching solvers against SciPy's exact optimum
     encoder   train.bench_encoder:run      encoder training pairs/s and embedding clouds/s
 """
@@ -16,7 +17,8 @@ from __future__ import annotations
 
 from eval.cli.args import agent_help, int_at_least, positive_int
 
-BENCHMARKS = ("render", "step", "episode", "sweep", "compile", "matching", "encoder")
+BENCHMARKS = ("render", "step", "episode", "sweep", "compile", "stages", "matching",
+              "encoder")
 ENCODER_BATCH = 64  # train.train_encoder.DEFAULT_BATCH (tests/test_train.py checks they agree)
 
 
@@ -81,6 +83,17 @@ def add_bench(sub, leaf) -> None:
                    help="source functions listed (default 15)")
     c.add_argument("--json", default=None, help="also write the record here")
     leaf(c, "eval.bench.compile:run")
+
+    g = b.add_parser("stages", help="seconds of each stage of the episode program apart "
+                     "(walkthrough, unshuffle, plan, rearrange, settling) beside the "
+                     "environment alone and the whole program")
+    g.add_argument("--episodes", type=positive_int("--episodes"), default=64,
+                   help="episodes per repetition (64)")
+    _program_options(g)
+    g.add_argument("--reps", type=positive_int("--reps"), default=3,
+                   help="timed repetitions (median; default 3)")
+    g.add_argument("--json", default=None, help="also write the record here")
+    leaf(g, "eval.bench.stages:run")
 
     m = b.add_parser("matching", help="the matching solvers (Hungarian, Sinkhorn, auction) "
                      "against SciPy's exact optimum on random problems")

@@ -1,0 +1,213 @@
+"""`cavr bench stages`: where the episode program's time goes, stage by stage.
+
+    cavr bench stages [--episodes N] [--batch B] [--preset quick|full|paper] [--level ...]
+                      [--agent A] [--set k=v ...] [--reps R] [--json F]
+
+The episode program (`eval.episode.run_episode`) is five stages run one after the other in one
+compiled program: the walkthrough, the unshuffle (closer-aligned retrace with the diff-cloud),
+the plan (DBSCAN, appearance features, matching), the rearrangement (the executor) and the
+settling with the metrics. Here each stage is its own compiled program (`vmap` over the
+batch's rooms, the same functions and keys as the episode), fed the previous stage's outputs,
+and timed apart: one untimed pass makes every stage's inputs, then R repetitions time each
+stage over all batches (median). Beside the three stepping stages runs the environment alone
+for the same number of steps (render + step with a fixed cycle of actions, no agent) and the
+render alone (the stage's state turned each step, so nothing can be hoisted): a stage's time
+minus its environment's is the agent's share. The whole episode program is timed in the same
+run, so the record shows what splitting it costs (the stages' sum against the whole), and the
+split's metrics are checked against the whole program's (`max_metric_difference`).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+STAGES = ("walkthrough", "unshuffle", "plan", "rearrange", "settle_metrics")
+
+
+def stage_functions(cfg):
+    """{stage: one room's function} of the episode program's stages, each taking the previous
+    stage's outputs (the keys split as `run_episode` splits them)."""
+    from cavr_jax import agent as AG
+    from envs import env as E
+    from envs import metrics as mt
+    from envs import truth
+    from eval import episode as EP
+
+    agent = cfg.make_agent()
+    ecfg = cfg.env()
+
+    def walkthrough(params, task, models, key):
+        key_walk, _ = jax.random.split(key)
+        nk = EP.noise_keys(params, key)
+        _, ag, _, _, _ = EP.walkthrough_stage(cfg, agent, params, task, key_walk, False,
+                                              nk.walk, AG.as_models(models))
+        return ag
+
+    def unshuffle(params, task, models, key, ag):
+        nk = EP.noise_keys(params, key)
+        us, ag, drift, start, _ = EP.unshuffle_stage(cfg, agent, params, task, ag, nk, key,
+                                                     False, AG.as_models(models))
+        return us, ag, drift, start
+
+    def plan(params, task, models, key, ag):
+        _, key_label = jax.random.split(key)
+        ag, _ = agent.plan(ag, params.agent(),
+                           EP.plan_inputs(cfg, params, task, AG.as_models(models), key_label))
+        return ag
+
+    def rearrange(params, task, key, us, ag, drift):
+        nk = EP.noise_keys(params, key)
+        us, ag, _ = EP.rearrange_stage(cfg, agent, params, task, us, ag, drift, nk, key)
+        return us
+
+    def settle_metrics(params, task, us, start):
+        us = E.settle_state(ecfg, us, cfg.settle_steps)
+        goal = truth.metric_state(cfg.layout(), task.fields, task.goal_qpos)
+        return mt.compute_metrics(goal, start, E.final_metric_states(ecfg, us))
+
+    return {"walkthrough": walkthrough, "unshuffle": unshuffle, "plan": plan,
+            "rearrange": rearrange, "settle_metrics": settle_metrics}
+
+
+def environment_functions(cfg):
+    """{name: one room's function of (task, key)} of the environment alone: `env_<stage>`
+    renders and steps for the stage's number of steps (actions cycling through move ahead,
+    rotate left and right; interactions as the stage has them), `render` renders the
+    walkthrough's number of frames, turning between frames."""
+    from envs import env as E
+    from envs.batching import per_room
+
+    ecfg = cfg.env()
+    zero3 = jnp.zeros(3, jnp.float32)
+
+    def env_loop(stage, steps, interactions):
+        def fn(task, key):
+            def body(s, t):
+                s = E.observed(ecfg, s)
+                return E.step(ecfg, s, t % 3, zero3, interactions=interactions,
+                              observe_now=False), s.obs.depth[0, 0]
+            s0 = per_room(E.reset(ecfg, task, stage, observe_now=False), key)
+            return jax.lax.scan(body, s0, jnp.arange(steps))[1]
+        return fn
+
+    def render(task, key):
+        def body(s, t):
+            s = s.replace(heading=(s.heading + 1) % 4)
+            return s, E.observed(ecfg, s).obs.depth[0, 0]
+        s0 = per_room(E.reset(ecfg, task, E.WALKTHROUGH, observe_now=False), key)
+        return jax.lax.scan(body, s0, jnp.arange(cfg.walk_steps + 1))[1]
+
+    return {"env_walkthrough": env_loop(E.WALKTHROUGH, cfg.walk_steps + 1, False),
+            "env_unshuffle": env_loop(E.UNSHUFFLE, cfg.unshuffle_steps + 1, False),
+            "env_rearrange": env_loop(E.UNSHUFFLE, cfg.rearrange_steps, True),
+            "render": render}
+
+
+def _timed(fn, args_per_batch, reps: int) -> tuple[float, list[float], list]:
+    """(compile seconds, repetition seconds, outputs of the first pass) of the jitted `fn`
+    over every batch's arguments."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args_per_batch[0]).compile()
+    compile_s = time.perf_counter() - t0
+    outs = [jax.block_until_ready(compiled(*a)) for a in args_per_batch]
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready([compiled(*a) for a in args_per_batch])
+        times.append(time.perf_counter() - t0)
+    return compile_s, times, outs
+
+
+def bench_stages(a) -> dict:
+    from eval import episode as EP
+    from eval.bench.episode import setup
+
+    from eval.errors import UsageError
+
+    if a.agent in EP.AGENTS and getattr(EP.EpisodeConfig(agent=a.agent).make_agent(),
+                                        "passive", False):
+        raise UsageError(f"--agent {a.agent} never acts: its episode has no stages to time.")
+    cfg, params, params_over, models, host = setup(a)
+    dev = jax.devices()[0]
+    rec = {"bench": "stages", "device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
+           "episodes": a.episodes, "batch": a.batch, "agent": a.agent, "preset": a.preset,
+           "level": a.level, "resolution": cfg.resolution, "params": params_over, "reps": a.reps,
+           "steps": {"walkthrough": cfg.walk_steps + 1, "unshuffle": cfg.unshuffle_steps + 1,
+                     "rearrange": cfg.rearrange_steps, "settle": cfg.settle_steps},
+           "stages": {}, "environment": {}}
+    axes = {"walkthrough": (None, 0, None, 0), "unshuffle": (None, 0, None, 0, 0),
+            "plan": (None, 0, None, 0, 0), "rearrange": (None, 0, 0, 0, 0, 0),
+            "settle_metrics": (None, 0, 0, 0)}
+    batched = {k: jax.jit(jax.vmap(f, in_axes=axes[k]))
+               for k, f in stage_functions(cfg).items()}
+    tasks = [b[1] for b in host]
+    keys = [b[2] for b in host]
+    n = len(host)
+    runs = {}
+
+    def stage(name, args):
+        c, times, outs = _timed(batched[name], args, a.reps)
+        runs[name] = {"compile_s": c, "median_s": statistics.median(times), "times_s": times}
+        return outs
+
+    ags = stage("walkthrough", [(params, tasks[i], models, keys[i]) for i in range(n)])
+    un = stage("unshuffle", [(params, tasks[i], models, keys[i], ags[i]) for i in range(n)])
+    planned = stage("plan", [(params, tasks[i], models, keys[i], un[i][1]) for i in range(n)])
+    us = stage("rearrange", [(params, tasks[i], keys[i], un[i][0], planned[i], un[i][2])
+                             for i in range(n)])
+    metrics = stage("settle_metrics", [(params, tasks[i], us[i], un[i][3]) for i in range(n)])
+    total = sum(r["median_s"] for r in runs.values())
+    for name in STAGES:
+        r = runs[name]
+        r.update(share=r["median_s"] / total,
+                 ms_per_episode=1000.0 * r["median_s"] / a.episodes)
+        rec["stages"][name] = r
+    for name, f in environment_functions(cfg).items():
+        c, times, _ = _timed(jax.jit(jax.vmap(f)), [(tasks[i], keys[i]) for i in range(n)],
+                             a.reps)
+        med = statistics.median(times)
+        rec["environment"][name] = {"compile_s": c, "median_s": med, "times_s": times,
+                                    "ms_per_episode": 1000.0 * med / a.episodes}
+    for name in ("walkthrough", "unshuffle", "rearrange"):
+        env_s = rec["environment"]["env_" + name]["median_s"]
+        rec["stages"][name]["environment_share"] = min(env_s / runs[name]["median_s"], 1.0)
+    c, times, whole_out = _timed(EP.episode_program(cfg),
+                         [(params, tasks[i], models, keys[i]) for i in range(n)], a.reps)
+    whole = statistics.median(times)
+    rec["whole"] = {"compile_s": c, "median_s": whole, "times_s": times,
+                    "episodes_per_s": a.episodes / whole}
+    # the split computes the same episodes: its metrics against the whole program's
+    rec["max_metric_difference"] = {
+        k: max(float(np.max(np.abs(np.asarray(m[k], np.float64)
+                                   - np.asarray(w[k], np.float64))))
+               for m, w in zip(metrics, whole_out))
+        for k in ("success", "fixed_strict", "energy_remaining", "misplaced")}
+    rec["stages_sum_s"] = total
+    rec["split_overhead"] = total / whole - 1.0
+    rec["largest"] = max(STAGES, key=lambda k: runs[k]["median_s"])
+    return rec
+
+
+def run(a) -> int:
+    """`cavr bench stages` from parsed arguments (`eval.cli.bench_args`): prints a table and
+    the record and, with `--json`, writes it."""
+    from eval.jobs.files import write_json_atomic
+
+    rec = bench_stages(a)
+    for name, r in rec["stages"].items():
+        env = r.get("environment_share")
+        print(f"  {name:15s} {r['median_s']:9.3f} s  {100 * r['share']:5.1f}%"
+              + ("" if env is None else f"  (environment {100 * env:.0f}%)"))
+    print(f"  whole program   {rec['whole']['median_s']:9.3f} s  "
+          f"({rec['whole']['episodes_per_s']:.2f} episodes/s; stages' sum "
+          f"{100 * rec['split_overhead']:+.0f}%)")
+    print(json.dumps(rec))
+    if a.json:
+        write_json_atomic(a.json, rec)
+    return 0
