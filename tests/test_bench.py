@@ -6,7 +6,8 @@ import sys
 
 from cli_helpers import cli, cli_many, one_sentence
 
-BENCHMARKS = ("render", "step", "episode", "sweep", "compile", "matching", "encoder")
+BENCHMARKS = ("render", "step", "episode", "sweep", "compile", "stages", "matching",
+              "encoder")
 
 
 def _bench(tmp_path, *args):

@@ -111,30 +111,3 @@ def test_bench_compile_splits_the_compile_and_counts_equations(tmp_path, capsys,
     assert capsys.readouterr().err.strip() == ("cavr bench compile: --top must be a "
                                                "positive integer, got 0.")
 
-
-def test_bench_stages_times_each_stage_of_the_same_episodes(tmp_path, capsys):
-    from eval.bench.stages import STAGES
-    from eval.cli.main import main
-
-    out = tmp_path / "s.json"
-    assert main(["bench", "stages", "--episodes", "2", "--batch", "2", "--reps", "1",
-                 *TINY_SETS, "--json", str(out)]) == 0
-    rec = json.loads(out.read_text())
-    printed = capsys.readouterr().out
-    assert json.loads(printed.strip().splitlines()[-1]) == rec
-    assert set(rec["stages"]) == set(STAGES)
-    for name, r in rec["stages"].items():
-        assert r["median_s"] > 0 and r["compile_s"] > 0 and f"  {name} " in printed
-    assert sum(r["share"] for r in rec["stages"].values()) == pytest.approx(1.0)
-    assert rec["steps"] == {"walkthrough": 31, "unshuffle": 31, "rearrange": 60, "settle": 20}
-    for name in ("walkthrough", "unshuffle", "rearrange"):
-        assert 0 < rec["stages"][name]["environment_share"] <= 1
-    assert set(rec["environment"]) == {"env_walkthrough", "env_unshuffle", "env_rearrange",
-                                       "render"}
-    # the stages, chained, are the episode: the same metrics as the whole program
-    assert rec["max_metric_difference"] == {"success": 0.0, "fixed_strict": 0.0,
-                                            "energy_remaining": 0.0, "misplaced": 0.0}
-    assert rec["whole"]["episodes_per_s"] > 0 and rec["largest"] in STAGES
-    assert main(["bench", "stages", "--agent", "null"]) == 2
-    assert capsys.readouterr().err.strip() == ("cavr bench stages: --agent null never acts: "
-                                               "its episode has no stages to time.")

@@ -200,6 +200,38 @@ def test_noisy_eval_is_reproducible_and_reaches_the_agent_only(tmp_path, env4, t
 
 # --- multi-host helpers (no real processes) ------------------------------------------------
 
+def test_bench_stages_chains_to_the_evaluated_episodes(tmp_path, capsys, tiny_runs):
+    """`cavr bench stages` times the episode's five stages as separate programs; chained, they
+    give the 4-room evaluation's episodes (the whole program, `--skip-whole` here, is that
+    evaluation's)."""
+    from eval.bench.stages import STAGES
+    from eval.cli.main import main
+
+    d1, _ = tiny_runs
+    out = tmp_path / "s.json"
+    assert main(["bench", "stages", *TINY, "--reps", "1", "--skip-whole", "--json",
+                 str(out)]) == 0
+    rec = json.loads(out.read_text())
+    printed = capsys.readouterr().out
+    assert json.loads(printed.strip().splitlines()[-1]) == rec
+    assert set(rec["stages"]) == set(STAGES) and rec["largest"] in STAGES
+    for name, r in rec["stages"].items():
+        assert r["median_s"] > 0 and r["compile_s"] > 0 and f"  {name} " in printed
+    assert sum(r["share"] for r in rec["stages"].values()) == pytest.approx(1.0)
+    assert rec["steps"] == {"walkthrough": 31, "unshuffle": 31, "rearrange": 60, "settle": 20}
+    for name in ("walkthrough", "unshuffle", "rearrange"):
+        assert 0 < rec["stages"][name]["environment_share"] <= 1
+    assert set(rec["environment"]) == {"env_walkthrough", "env_unshuffle", "env_rearrange",
+                                       "render"}
+    assert "whole" not in rec
+    rows = read_csv(d1 / "episodes.csv")
+    for k, got in rec["episode_metrics"].items():
+        assert got == pytest.approx([float(r[k]) for r in rows], abs=1e-5), k
+    assert main(["bench", "stages", "--agent", "null"]) == 2
+    assert capsys.readouterr().err.strip() == ("cavr bench stages: --agent null never acts: "
+                                               "its episode has no stages to time.")
+
+
 def test_host_batches_partition():
     for nb in (0, 1, 5, 12, 13):
         for k in (1, 2, 3, 8):

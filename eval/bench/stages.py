@@ -1,7 +1,7 @@
 """`cavr bench stages`: where the episode program's time goes, stage by stage.
 
     cavr bench stages [--episodes N] [--batch B] [--preset quick|full|paper] [--level ...]
-                      [--agent A] [--set k=v ...] [--reps R] [--json F]
+                      [--agent A] [--set k=v ...] [--reps R] [--skip-whole] [--json F]
 
 The episode program (`eval.episode.run_episode`) is five stages run one after the other in one
 compiled program: the walkthrough, the unshuffle (closer-aligned retrace with the diff-cloud),
@@ -13,8 +13,9 @@ stage over all batches (median). Beside the three stepping stages runs the envir
 for the same number of steps (render + step with a fixed cycle of actions, no agent) and the
 render alone (the stage's state turned each step, so nothing can be hoisted): a stage's time
 minus its environment's is the agent's share. The whole episode program is timed in the same
-run, so the record shows what splitting it costs (the stages' sum against the whole), and the
-split's metrics are checked against the whole program's (`max_metric_difference`).
+run (unless `--skip-whole`), so the record shows what splitting it costs (the stages' sum
+against the whole), and the split's metrics are checked against the whole program's
+(`max_metric_difference`); `episode_metrics` holds each episode's metrics from the stages.
 """
 
 from __future__ import annotations
@@ -177,19 +178,24 @@ def bench_stages(a) -> dict:
     for name in ("walkthrough", "unshuffle", "rearrange"):
         env_s = rec["environment"]["env_" + name]["median_s"]
         rec["stages"][name]["environment_share"] = min(env_s / runs[name]["median_s"], 1.0)
-    c, times, whole_out = _timed(EP.episode_program(cfg),
-                         [(params, tasks[i], models, keys[i]) for i in range(n)], a.reps)
-    whole = statistics.median(times)
-    rec["whole"] = {"compile_s": c, "median_s": whole, "times_s": times,
-                    "episodes_per_s": a.episodes / whole}
-    # the split computes the same episodes: its metrics against the whole program's
-    rec["max_metric_difference"] = {
-        k: max(float(np.max(np.abs(np.asarray(m[k], np.float64)
-                                   - np.asarray(w[k], np.float64))))
-               for m, w in zip(metrics, whole_out))
-        for k in ("success", "fixed_strict", "energy_remaining", "misplaced")}
+    keys4 = ("success", "fixed_strict", "energy_remaining", "misplaced")
+    # each episode's metrics as the chained stages give them (padding rows dropped)
+    rec["episode_metrics"] = {k: [float(v) for b, m in zip(host, metrics)
+                                  for v in np.asarray(m[k])[:b[0]]] for k in keys4}
     rec["stages_sum_s"] = total
-    rec["split_overhead"] = total / whole - 1.0
+    if not a.skip_whole:
+        c, times, whole_out = _timed(EP.episode_program(cfg),
+                                     [(params, tasks[i], models, keys[i]) for i in range(n)],
+                                     a.reps)
+        whole = statistics.median(times)
+        rec["whole"] = {"compile_s": c, "median_s": whole, "times_s": times,
+                        "episodes_per_s": a.episodes / whole}
+        # the split computes the same episodes: its metrics against the whole program's
+        rec["max_metric_difference"] = {
+            k: max(float(np.max(np.abs(np.asarray(m[k], np.float64)
+                                       - np.asarray(w[k], np.float64))))
+                   for m, w in zip(metrics, whole_out)) for k in keys4}
+        rec["split_overhead"] = total / whole - 1.0
     rec["largest"] = max(STAGES, key=lambda k: runs[k]["median_s"])
     return rec
 
@@ -204,9 +210,10 @@ def run(a) -> int:
         env = r.get("environment_share")
         print(f"  {name:15s} {r['median_s']:9.3f} s  {100 * r['share']:5.1f}%"
               + ("" if env is None else f"  (environment {100 * env:.0f}%)"))
-    print(f"  whole program   {rec['whole']['median_s']:9.3f} s  "
-          f"({rec['whole']['episodes_per_s']:.2f} episodes/s; stages' sum "
-          f"{100 * rec['split_overhead']:+.0f}%)")
+    if "whole" in rec:
+        print(f"  whole program   {rec['whole']['median_s']:9.3f} s  "
+              f"({rec['whole']['episodes_per_s']:.2f} episodes/s; stages' sum "
+              f"{100 * rec['split_overhead']:+.0f}%)")
     print(json.dumps(rec))
     if a.json:
         write_json_atomic(a.json, rec)

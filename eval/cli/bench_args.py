@@ -92,6 +92,9 @@ def add_bench(sub, leaf) -> None:
     _program_options(g)
     g.add_argument("--reps", type=positive_int("--reps"), default=3,
                    help="timed repetitions (median; default 3)")
+    g.add_argument("--skip-whole", action="store_true",
+                   help="skip the whole program (its timing and the check that the stages "
+                        "give its metrics)")
     g.add_argument("--json", default=None, help="also write the record here")
     leaf(g, "eval.bench.stages:run")
 
