@@ -18,10 +18,9 @@ Each part is a bounded buffer of ``capacity`` points, filled in arrival order, w
 de-duplication: a point whose voxel (``voxel_index``, ``floor(xyz / voxel_size)``) is already in the part is
 ignored, so the first point seen of each voxel is kept. Voxels are found through a sort-free
 open-addressing hash table (linear probing, ``table_size >= 2 * capacity`` entries, each a buffer
-slot or -1) that all pixels of a frame probe in parallel for at most a fixed number of rounds
-(stopping early once none is pending). Points of a new voxel that find the buffer full are
-counted in ``overflow``; points still unresolved after the last probing round are counted in
-``probe_overflow``. Nothing is dropped silently: for every
+slot or -1) that all pixels of a frame probe in parallel for a fixed number of rounds. Points of a
+new voxel that find the buffer full are counted in ``overflow``; points still unresolved after
+the last probing round are counted in ``probe_overflow``. Nothing is dropped silently: for every
 candidate pixel, either its voxel is in the part or it was counted.
 
 Everything works on one room with static shapes; batch with ``jax.vmap``. The change threshold
@@ -181,9 +180,7 @@ def insert_points(
 ) -> Part:
     """Adds the masked points to a part, one per new voxel, counting what does not fit.
 
-    All points probe the table in parallel, for at most ``probes`` rounds (the loop stops at the
-    first round with nothing pending, which would change nothing). Points of one voxel move
-    through the table together;
+    All points probe the table in parallel. Points of one voxel move through the table together;
     at an empty entry the lowest-index claimant wins and takes the next free buffer slot (slots
     of one round go in index order), its same-voxel mates become duplicates, other claimants
     probe on. So the kept point of each voxel is its first (lowest-index) point.
@@ -203,8 +200,8 @@ def insert_points(
     key = voxel_index(xyz.astype(jnp.float32), voxel_size)
     idx = jnp.arange(n, dtype=jnp.int32)
 
-    def body(st):
-        rounds, pos, pending, slot_of, voxel, table, count, over = st
+    def body(_, st):
+        pos, pending, slot_of, voxel, table, count, over = st
         s = table[pos]
         occupied = s >= 0
         same = occupied & jnp.all(voxel[jnp.maximum(s, 0)] == key, axis=-1)
@@ -228,13 +225,9 @@ def insert_points(
         pos = jnp.where(advance, (pos + 1) & (t - 1), pos)
         count = count + jnp.sum(fits, dtype=jnp.int32)
         over = over + jnp.sum(dropped, dtype=jnp.int32)
-        return rounds + 1, pos, pending & ~resolved, slot_of, voxel, table, count, over
-
-    def more(st):  # a round with nothing pending changes nothing: stop there
-        return (st[0] < probes) & st[2].any()
+        return pos, pending & ~resolved, slot_of, voxel, table, count, over
 
     st0 = (
-        jnp.zeros((), jnp.int32),
         _hash(key, t),
         jnp.asarray(mask, bool),
         jnp.full((n,), -1, jnp.int32),
@@ -243,7 +236,7 @@ def insert_points(
         part.count,
         part.overflow,
     )
-    _, _, pending, slot_of, voxel, table, count, over = jax.lax.while_loop(more, body, st0)
+    _, pending, slot_of, voxel, table, count, over = jax.lax.fori_loop(0, probes, body, st0)
     where = jnp.where(slot_of >= 0, slot_of, c)
     return Part(
         xyz=part.xyz.at[where].set(xyz.astype(jnp.float32), mode="drop"),
