@@ -25,9 +25,7 @@ def roomr_small():
 @pytest.fixture(scope="session")
 def env4():
     """Environment of a `cavr` subprocess with 4 virtual CPU devices, sharing the session's
-    compilation cache with every test that uses it (on both xdist workers): the 4-room,
-    1-device tiny program of `tests/test_sharding.py` is compiled once, and
-    `tests/test_bench_episode.py` and `tests/test_sweep.py` load it."""
+    compilation cache with every test that uses it (on both xdist workers)."""
     from eval.scale import multihost
 
     env = dict(os.environ, JAX_PLATFORMS="cpu",

@@ -20,8 +20,10 @@ def _bench(env, *args):
 
 def test_bench_episode_writes_record(tmp_path, env4):
     out = tmp_path / "e.json"
+    # the null agent's program (no stages: it never acts) is enough for the record's shape;
+    # the cavr agent's program is timed by the stages benchmark's test (test_sharding.py)
     r = _bench(env4, "--episodes", "4", "--batch", "4", "--devices", "1", "--reps", "1",
-               *TINY_SETS, "--json", str(out))
+               "--agent", "null", *TINY_SETS, "--json", str(out))
     assert r.returncode == 0, r.stderr
     rec = json.loads(out.read_text())
     assert json.loads(r.stdout.strip().splitlines()[-1]) == rec  # printed and written

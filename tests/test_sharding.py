@@ -2,9 +2,9 @@
 
 The device count of the CPU backend must be fixed before JAX initialises, so the sharded runs
 are subprocesses with XLA_FLAGS=--xla_force_host_platform_device_count=4 (conftest's `env4`).
-They share the session's JAX compilation cache, so `tests/test_bench_episode.py`,
-`tests/test_sweep.py` and a later check reuse compiled programs; the 1- and 4-device programs
-differ, so each is compiled.
+They share the session's JAX compilation cache; the 1- and 4-device programs differ, so each
+is compiled. Tests that compare with the 4-room evaluation (the sweep, the noisy eval, the
+stages benchmark) sit here, beside it.
 """
 
 import csv
