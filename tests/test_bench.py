@@ -10,26 +10,24 @@ BENCHMARKS = ("render", "step", "episode", "sweep", "compile", "stages", "matchi
               "encoder")
 
 
-def _bench(tmp_path, *args):
-    out = tmp_path / "b.json"
-    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "bench", *args, "--json", str(out)],
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    return json.loads(out.read_text())
-
-
 def test_bench_render_and_step_write_json(tmp_path):
-    rec = _bench(tmp_path, "render", "--batch", "2", "--resolution", "8", "--reps", "1")
+    runs = (("render", "--batch", "2", "--resolution", "8", "--reps", "1"),
+            ("render", "--batch", "2", "--resolution", "8", "--reps", "1", "--chunks", "4",
+             "--phases"),
+            ("step", "--batch", "2", "--resolution", "8", "--reps", "1", "--parts"))
+    outs = [tmp_path / f"b{i}.json" for i in range(len(runs))]
+    # one interpreter for the three (one import of JAX and MuJoCo)
+    for r in cli_many(*(("bench", *a, "--json", str(o)) for a, o in zip(runs, outs))):
+        assert r.returncode == 0, r.stderr
+    rec = json.loads(outs[0].read_text())
     assert rec["fast_fps"] > 0 and rec["ref_fps"] > 0 and rec["ratio"] > 0
     assert rec["batch"] == 2 and rec["resolution"] == 8 and "device" in rec
     assert set(rec["fast"]) == {"1", "1+cap"} and len(rec["capacity"]) == 4
-    rec = _bench(tmp_path, "render", "--batch", "2", "--resolution", "8", "--reps", "1",
-                 "--chunks", "4", "--phases")
+    rec = json.loads(outs[1].read_text())
     assert set(rec["phases"]) == {"search", "render"} and rec["chunk"] == 4
     assert rec["phases"]["render"]["flops"] > rec["phases"]["search"]["flops"] > 0
     assert abs(rec["share"]["search"] + rec["share"]["shading"] - 1.0) < 1e-9
-    rec = _bench(tmp_path, "step", "--batch", "2", "--resolution", "8", "--reps", "1",
-                 "--parts")
+    rec = json.loads(outs[2].read_text())
     assert rec["fast"]["room_steps_per_s"] > 0 and rec["ref"]["room_steps_per_s"] > 0
     assert rec["fast_scan_rays"]["room_steps_per_s"] > 0
     assert rec["fast_pallas"]["room_steps_per_s"] > 0
