@@ -405,6 +405,16 @@ def rearrange_stage(cfg: EpisodeConfig, agent, params: Params, task: E.Task, us,
     return us, ag, rearr_rec
 
 
+def settle_stage(cfg: EpisodeConfig, task: E.Task, us, start_state):
+    """The end of the episode: the rearranged room settled under physics, and its RoomR
+    metrics against the goal (`envs.metrics.compute_metrics`, from the shuffled start's
+    metric state `start_state`): (settled env state, metrics)."""
+    ecfg = cfg.env()
+    us = E.settle_state(ecfg, us, cfg.settle_steps)
+    goal_state = truth.metric_state(cfg.layout(), task.fields, task.goal_qpos)
+    return us, mt.compute_metrics(goal_state, start_state, E.final_metric_states(ecfg, us))
+
+
 def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
                 record: bool = False):
     """One episode of one room. `models`: the learned parts (`cavr_jax.agent.Models`; a bare
@@ -412,7 +422,6 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
     (scalars, the keys of `eval.results`); with `record` (static) also a dict of per-step
     records for figures (`eval.jobs.visualize`)."""
     models = AG.as_models(models)
-    ecfg = cfg.env()
     agent = cfg.make_agent()
     ap = params.agent()
     if getattr(agent, "passive", False) and not record:
@@ -431,10 +440,7 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
     ag, plan = agent.plan(ag, ap, plan_inputs(cfg, params, task, models, key_label))
     us, ag, rearr_rec = rearrange_stage(cfg, agent, params, task, us, ag, drift, nk, key, record)
     rearrange_steps = us.steps
-    us = E.settle_state(ecfg, us, cfg.settle_steps)
-
-    goal_state = truth.metric_state(lay, task.fields, task.goal_qpos)
-    m = mt.compute_metrics(goal_state, start_state, E.final_metric_states(ecfg, us))
+    us, m = settle_stage(cfg, task, us, start_state)
     valid_obj = task.fields["obj_valid"]
     out = {
         **_roomr_metrics(m), "steps_walkthrough": ws.steps, "steps_unshuffle": unshuffle_steps,

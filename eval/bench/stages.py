@@ -35,13 +35,9 @@ def stage_functions(cfg):
     """{stage: one room's function} of the episode program's stages, each taking the previous
     stage's outputs (the keys split as `run_episode` splits them)."""
     from cavr_jax import agent as AG
-    from envs import env as E
-    from envs import metrics as mt
-    from envs import truth
     from eval import episode as EP
 
     agent = cfg.make_agent()
-    ecfg = cfg.env()
 
     def walkthrough(params, task, models, key):
         key_walk, _ = jax.random.split(key)
@@ -68,9 +64,7 @@ def stage_functions(cfg):
         return us
 
     def settle_metrics(params, task, us, start):
-        us = E.settle_state(ecfg, us, cfg.settle_steps)
-        goal = truth.metric_state(cfg.layout(), task.fields, task.goal_qpos)
-        return mt.compute_metrics(goal, start, E.final_metric_states(ecfg, us))
+        return EP.settle_stage(cfg, task, us, start)[1]
 
     return {"walkthrough": walkthrough, "unshuffle": unshuffle, "plan": plan,
             "rearrange": rearrange, "settle_metrics": settle_metrics}
