@@ -14,12 +14,26 @@ import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="session")
-def roomr_small():
-    """A small generated roomr val set (two scenes), shared by the tests."""
-    from envs import dataset as ds
+def roomr_small(tmp_path_factory):
+    """A small generated roomr val set (two scenes), shared by the tests: generated once a
+    session, by the first pytest-xdist worker that needs it, which writes it as a dataset
+    folder (`envs.dataset`'s own files) that the other worker loads."""
+    import fcntl
 
-    arrays, manifest = ds.generate("roomr", "val", episodes=100, seed=0, workers=1)
-    return arrays, manifest
+    from envs import dataset as ds
+    from eval.jobs.datasets import write_dataset
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # this session's folder, shared by its workers
+    folder = root / "roomr_small"
+    with open(root / "roomr_small.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not (folder / "manifest.json").exists():
+            arrays, manifest = ds.generate("roomr", "val", episodes=100, seed=0, workers=1)
+            write_dataset(folder, arrays, manifest)
+            return arrays, manifest
+    return ds.load(str(folder))
 
 
 @pytest.fixture(scope="session")

@@ -23,9 +23,10 @@ def _csv(path):
 
 def test_main_job_quick_default_solves_some_episodes(tmp_path):
     out = tmp_path / "run"
-    # the README's `cavr eval`, with its quick default (XLA's optimisations off, as in every
-    # test: the same rows in half the compile time, tests/conftest.py)
-    r = _eval("--out", str(out))
+    # the README's `cavr eval`, with its quick default and XLA's optimisations on, as a user
+    # runs it (the suite turns them off for its tiny programs, tests/conftest.py; here they
+    # repay their compile: 8 quick episodes in 78 s instead of 88 s, the same rows)
+    r = _eval("--out", str(out), env=dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="0"))
     assert r.returncode == 0, r.stderr
     rows = _csv(out / "episodes.csv")
     metrics = json.loads((out / "metrics.json").read_text())

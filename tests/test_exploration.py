@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from xla_helpers import xla_optimised
 
 from cavr_jax import actions as A
 from cavr_jax import exploration as X
@@ -74,7 +75,9 @@ def car(rooms):
     inner = jax.vmap(functools.partial(rollout, coverage=False), (0, 0, 0, None))
     run = jax.jit(jax.vmap(inner, (None, None, None, 0)))
     TRACES.clear()
-    out = jax.block_until_ready(run(room, pose, keys, jnp.asarray(EPS, jnp.float32)))
+    # 16 rooms x 3 values x 151 steps: 22 s with XLA's optimisations, 48 s without
+    with xla_optimised():
+        out = jax.block_until_ready(run(room, pose, keys, jnp.asarray(EPS, jnp.float32)))
     return out, len(TRACES)
 
 

@@ -5,9 +5,8 @@ noise bitwise exact, noisy moves in the step, and the CLI (noise reaches the age
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
-from cli_helpers import cli, one_sentence
+from cli_helpers import cli_many, one_sentence
 from env_helpers import CFG, LAYOUT, functions, task
 from envs import actions as A
 from envs import env as E
@@ -158,11 +157,12 @@ def test_a_noisy_move_lands_off_its_cell_unless_that_spot_is_blocked(roomr_small
 # agent's view is not) is in tests/test_sharding.py, beside the noiseless run it compares with.
 
 
-@pytest.mark.parametrize("item,needle", [("depth_noise=-1", "must be >= 0.0"),
-                                         ("rgb_noise=nan", "between 0.0 and 1.0"),
-                                         ("move_noise=0.5", "between 0.0 and 0.1"),
-                                         ("depth_noise=inf", "must be >= 0.0")])
-def test_bad_noise_values_get_one_sentence(tmp_path, item, needle):
-    r = cli("eval", "--set", item, "--out", str(tmp_path / "x"))
-    assert one_sentence(r) and needle in r.stderr, r.stderr
-    assert not (tmp_path / "x").exists()
+def test_bad_noise_values_get_one_sentence(tmp_path):
+    cases = (("depth_noise=-1", "must be >= 0.0"), ("rgb_noise=nan", "between 0.0 and 1.0"),
+             ("move_noise=0.5", "between 0.0 and 0.1"), ("depth_noise=inf", "must be >= 0.0"))
+    outs = [tmp_path / f"x{i}" for i in range(len(cases))]
+    runs = cli_many(*(("eval", "--set", item, "--out", str(o)) for (item, _), o in
+                      zip(cases, outs)))  # one interpreter for the four
+    for (item, needle), r, o in zip(cases, runs, outs):
+        assert one_sentence(r) and needle in r.stderr, (item, r.stderr)
+        assert not o.exists(), item

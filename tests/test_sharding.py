@@ -177,6 +177,35 @@ def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, tiny_ru
     assert steps[1.0] >= steps[5.0]
 
 
+def test_ablation_table_has_every_cell(tmp_path, tiny_runs):
+    """`cavr ablate`: the closer-aligned-retrace row under the four matching weights is one
+    sweep program over the weight modes, the sweep's program above (4 values of 1 room; a
+    compile-cache hit). Its cell with the default weights is what `cavr eval` gave on that
+    episode. (The coverage and semantic rows are that program with another walk: the walks
+    are tested in tests/test_walkthrough.py and tests/test_semantic.py.)"""
+    out = tmp_path / "ablate"
+    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "ablate", "--exploration", "cavr",
+                        "--episodes", "1", "--batch", "1", *TINY_STAGES, "--out", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    md = (out / "ablation.md").read_text()
+    body = [x for x in md.splitlines() if x.startswith("| closer")]
+    assert len(body) == 4 and all(x.count("[") == 4 for x in body), md
+    rows = read_csv(out / "episodes.csv")
+    assert [(x["exploration"], x["match_weights"]) for x in rows] == [
+        ("cavr", w) for w in EP.MATCH_MODES]
+    assert json.loads((out / "config.json").read_text())["exploration"] == ["cavr"]
+    default = EP.MATCH_MODES[int(EP.default_params().match_weights)]
+    got = next(x for x in rows if x["match_weights"] == default)
+    want = read_csv(tiny_runs[0] / "episodes.csv")[0]
+    assert got["episode_id"] == want["episode_id"]
+    for k in ("success", "fixed_strict", "steps_walkthrough", "matches"):
+        assert float(got[k]) == float(want[k]), k
+    assert abs(float(got["energy_remaining"]) - float(want["energy_remaining"])) < 1e-4
+    # the walk does not depend on the matching weights: every cell walked the same steps
+    assert len({x["steps_walkthrough"] for x in rows}) == 1
+
+
 NOISY = ["--set", "depth_noise=1.5", "--set", "depth_dropout=0.5", "--set", "rgb_noise=0.03",
          "--set", "exposure_change=0.2", "--set", "pose_drift=0.005", "--set",
          "heading_drift=0.5", "--set", "move_noise=0.02"]

@@ -1,37 +1,16 @@
 """`cavr ablate`, sweep and ablate bad input, the overlay figure, the category baseline (tiny
 stages)."""
 
-import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cli_helpers import TINY, cli, cli_many, one_sentence, read_csv
+from cli_helpers import cli_many, one_sentence
 
 
-# `cavr sweep` against `cavr eval` on the same episode is in tests/test_sharding.py, beside the
-# 4-room evaluation it compares with.
-
-
-def test_ablation_table_has_every_cell(tmp_path):
-    """The semantic exploration row with the shipped semantic network, under the four
-    matching weights: one sweep program over the weight modes (the closer-aligned-retrace
-    and coverage rows are the same program with another walk, tested in
-    tests/test_walkthrough.py and by the sweep of tests/test_sharding.py)."""
-    out = tmp_path / "ablate"
-    r = cli("ablate", "--exploration", "semantic", "--episodes", "1", "--batch", "1", *TINY,
-            "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    md = (out / "ablation.md").read_text()
-    body = [x for x in md.splitlines() if x.startswith("| semantic")]
-    assert len(body) == 4 and all(x.count("[") == 4 for x in body)
-    rows = read_csv(out / "episodes.csv")
-    assert {(x["exploration"], x["match_weights"]) for x in rows} == {
-        ("semantic", w) for w in ("uniform", "visual", "geometric", "both")}
-    assert all(float(x["steps_walkthrough"]) > 0 for x in rows)
-    config = json.loads((out / "config.json").read_text())
-    assert config["exploration"] == ["semantic"] and config["semantic_model"] is None
+# `cavr sweep` and `cavr ablate` against `cavr eval` on the same episode are in
+# tests/test_sharding.py, beside the 4-room evaluation they compare with.
 
 
 def test_sweep_and_ablate_bad_input(tmp_path):

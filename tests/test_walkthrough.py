@@ -3,6 +3,7 @@
 import jax
 import numpy as np
 from scipy import stats
+from xla_helpers import xla_optimised
 
 from envs import env as E
 from eval import episode as EP
@@ -18,12 +19,8 @@ def test_car_sees_more_objects_close_than_coverage(roomr_small):
         cfg = EP.EpisodeConfig(agent=agent, resolution=16, walk_steps=100)
         # 50 rooms x 101 steps: XLA's optimisations pay for themselves here (the suite turns
         # them off for its many tiny programs): 44 s instead of 163 s, the same counts
-        before = jax.config.values["jax_disable_most_optimizations"]
-        jax.config.update("jax_disable_most_optimizations", False)
-        try:
+        with xla_optimised():
             out = EP.walkthrough_program(cfg)(EP.default_params(), tasks, keys)
-        finally:
-            jax.config.update("jax_disable_most_optimizations", before)
         seen[agent] = np.asarray(out["objects_seen_close"])
         total = np.asarray(out["objects"])
         cov = np.asarray(out["coverage"])
