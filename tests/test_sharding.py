@@ -3,10 +3,11 @@
 The device count of the CPU backend must be fixed before JAX initialises, so the sharded runs
 are subprocesses with XLA_FLAGS=--xla_force_host_platform_device_count=4 (conftest's `env4`).
 They share the session's JAX compilation cache; the 1- and 4-device programs differ, so each
-is compiled. Tests that compare with the 4-room evaluation (the sweep, the noisy eval, the
-stages benchmark) sit here, beside it.
+is compiled. Tests that compare with the 4-room evaluation (the sweep, the ablation, the noisy
+eval, the stages benchmark) sit here, beside it.
 """
 
+import concurrent.futures
 import csv
 import json
 import os
@@ -43,13 +44,28 @@ def _both(env, args1, args4):
         assert p.returncode == 0, err
 
 
+NOISY = ("--set", "depth_noise=1.5", "--set", "depth_dropout=0.5", "--set", "rgb_noise=0.03",
+         "--set", "exposure_change=0.2", "--set", "pose_drift=0.005", "--set",
+         "heading_drift=0.5", "--set", "move_noise=0.02")
+
+
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory, env4):
-    """The 4-room tiny `cavr eval` on 1 and on 4 devices, run at once: (d1, d4) folders."""
+    """The 4-room tiny `cavr eval` on 1 and on 4 devices, run at once: (d1, d4) folders.
+    While the 4-device program compiles, the 1-device interpreter also runs the noisy
+    evaluation twice with one seed (`noisy_a`, `noisy_b` beside d1): the same compiled
+    program, since the noise is traced."""
     tmp = tmp_path_factory.mktemp("tiny_runs")
     d1, d4 = tmp / "d1", tmp / "d4"
-    _both(env4, TINY + ("--devices", "1", "--out", str(d1)),
-          TINY + ("--devices", "4", "--out", str(d4)))
+    one = [("eval", *TINY, "--devices", "1", "--out", str(d1))] + [
+        ("eval", *TINY, "--devices", "1", *NOISY, "--out", str(tmp / n))
+        for n in ("noisy_a", "noisy_b")]
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        many = pool.submit(cli_many, *one, env=env4)
+        four = pool.submit(_eval, env4, *TINY, "--devices", "4", "--out", str(d4))
+        runs = many.result() + [four.result()]
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-3000:]
     return d1, d4
 
 
@@ -206,22 +222,15 @@ def test_ablation_table_has_every_cell(tmp_path, tiny_runs):
     assert len({x["steps_walkthrough"] for x in rows}) == 1
 
 
-NOISY = ["--set", "depth_noise=1.5", "--set", "depth_dropout=0.5", "--set", "rgb_noise=0.03",
-         "--set", "exposure_change=0.2", "--set", "pose_drift=0.005", "--set",
-         "heading_drift=0.5", "--set", "move_noise=0.02"]
-
-
-def test_noisy_eval_is_reproducible_and_reaches_the_agent_only(tmp_path, env4, tiny_runs):
-    """Sensor noise (envs.sensors) through `cavr eval`: the 1-device program above (the noise
-    is traced), twice in one interpreter. The same seed twice gives the same noisy run
-    bitwise; the ground truth (start energy) is the noiseless run's, what the agent saw is
-    not."""
-    runs = cli_many(*(("eval", *TINY, "--devices", "1", *NOISY, "--out", str(tmp_path / n))
-                      for n in ("a", "b")), env=env4)
-    assert all(r.returncode == 0 for r in runs), runs[0].stderr[-2000:]
-    a, b = ((tmp_path / n / "episodes.csv").read_text() for n in ("a", "b"))
+def test_noisy_eval_is_reproducible_and_reaches_the_agent_only(tiny_runs):
+    """Sensor noise (envs.sensors) through `cavr eval`: the 1-device program of the fixture
+    (the noise is traced), twice in its interpreter. The same seed twice gives the same noisy
+    run bitwise; the ground truth (start energy) is the noiseless run's, what the agent saw
+    is not."""
+    na, nb = (tiny_runs[0].parent / n for n in ("noisy_a", "noisy_b"))
+    a, b = ((n / "episodes.csv").read_text() for n in (na, nb))
     assert a == b
-    ra, re_ = read_csv(tmp_path / "a" / "episodes.csv"), read_csv(tiny_runs[0] / "episodes.csv")
+    ra, re_ = read_csv(na / "episodes.csv"), read_csv(tiny_runs[0] / "episodes.csv")
     assert [x["start_energy"] for x in ra] == [x["start_energy"] for x in re_]
     agent_side = ("aligned_frames", "coverage", "entities_moved", "steps_walkthrough")
     assert any(x[k] != y[k] for x, y in zip(ra, re_) for k in agent_side)
