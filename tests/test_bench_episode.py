@@ -7,10 +7,7 @@ import subprocess
 import sys
 
 import pytest
-
-TINY_SETS = ("--set", "resolution=16", "--set", "walk_steps=30", "--set", "unshuffle_steps=30",
-             "--set", "rearrange_steps=60", "--set", "settle_steps=20", "--set",
-             "diff_capacity=512")
+from cli_helpers import TINY
 
 
 def _bench(env, *args):
@@ -23,7 +20,7 @@ def test_bench_episode_writes_record(tmp_path, env4):
     # the null agent's program (no stages: it never acts) is enough for the record's shape;
     # the cavr agent's program is timed by the stages benchmark's test (test_sharding.py)
     r = _bench(env4, "--episodes", "4", "--batch", "4", "--devices", "1", "--reps", "1",
-               "--agent", "null", *TINY_SETS, "--json", str(out))
+               "--agent", "null", *TINY, "--json", str(out))
     assert r.returncode == 0, r.stderr
     rec = json.loads(out.read_text())
     assert json.loads(r.stdout.strip().splitlines()[-1]) == rec  # printed and written
@@ -79,7 +76,7 @@ def test_bench_compile_splits_the_compile_and_counts_equations(tmp_path, capsys,
     counted = bench_compile.equations_by_function
     monkeypatch.setattr(bench_compile, "equations_by_function", counting)
     out = tmp_path / "c.json"
-    assert main(["bench", "compile", "--batch", "4", "--top", "5", *TINY_SETS,
+    assert main(["bench", "compile", "--batch", "4", "--top", "5", *TINY,
                  "--json", str(out)]) == 0
     rec = json.loads(out.read_text())
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == rec

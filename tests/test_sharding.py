@@ -17,7 +17,7 @@ import textwrap
 
 import pytest
 from cli_helpers import TINY as TINY_STAGES
-from cli_helpers import cli_many, read_csv
+from cli_helpers import cli, cli_many, read_csv
 
 from eval import episode as EP
 from eval import results as R
@@ -200,9 +200,8 @@ def test_ablation_table_has_every_cell(tmp_path, tiny_runs):
     episode. (The coverage and semantic rows are that program with another walk: the walks
     are tested in tests/test_walkthrough.py and tests/test_semantic.py.)"""
     out = tmp_path / "ablate"
-    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "ablate", "--exploration", "cavr",
-                        "--episodes", "1", "--batch", "1", *TINY_STAGES, "--out", str(out)],
-                       capture_output=True, text=True)
+    r = cli("ablate", "--exploration", "cavr", "--episodes", "1", "--batch", "1", *TINY_STAGES,
+            "--out", str(out))
     assert r.returncode == 0, r.stderr
     md = (out / "ablation.md").read_text()
     body = [x for x in md.splitlines() if x.startswith("| closer")]

@@ -1,6 +1,4 @@
-"""`cavr ablate`, sweep and ablate bad input, the overlay figure, the category baseline (tiny
-stages)."""
-
+"""Sweep and ablate bad input, the overlay figure, the category baseline (tiny stages)."""
 
 import jax
 import jax.numpy as jnp

@@ -5,12 +5,10 @@ import subprocess
 import sys
 
 import numpy as np
+from cli_helpers import TINY
 from PIL import Image
 
 from eval.jobs import visualize as V
-
-TINY = ("--set", "resolution=16", "--set", "walk_steps=30", "--set", "unshuffle_steps=30",
-        "--set", "rearrange_steps=60", "--set", "settle_steps=20", "--set", "diff_capacity=512")
 
 
 def _visualize(*args):
