@@ -142,9 +142,11 @@ def test_flat_kinematics_equals_mjx_and_c_kinematics(roomr_small):
         rows = np.arange(2)
         s = arrays["scene_index"][rows]
         f = mjx_model.device_fields({k: arrays[k][s] for k in mjx_model.MODEL_FIELDS})
+        # jitted: op by op, the two kinematics dispatched ~3,000 small programs (30 s more)
+        fast_fn = jax.jit(jax.vmap(functools.partial(mjx_model.kinematics, mx)))
+        ref_fn = jax.jit(jax.vmap(functools.partial(mjx_model.mjx_kinematics, mx)))
         for qpos in (arrays["start_qpos"][rows], arrays["goal_qpos"][s]):
-            fast = jax.vmap(functools.partial(mjx_model.kinematics, mx))(f, qpos)
-            ref = jax.vmap(functools.partial(mjx_model.mjx_kinematics, mx))(f, qpos)
+            fast, ref = fast_fn(f, qpos), ref_fn(f, qpos)
             for a, b in zip(fast, ref):
                 np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-5)
         scene = {k: arrays[k][s[1]] for k in ds.SCENE_KEYS}

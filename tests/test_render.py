@@ -1,5 +1,6 @@
 """Ray caster tests: fast path (envs.render) and mjx.ray path (envs.render_ref) vs C mj_ray."""
 
+import functools
 import math
 
 import jax
@@ -348,8 +349,10 @@ def test_empty_room_is_the_same_from_every_kernel(scene):
     d = _forward(m_c, QPOS[0])
     parked = table.__class__(table.geom_type, table.size, table.rgba, table.texture,
                              jnp.zeros_like(table.active))
-    frames = [render(d.geom_xpos, d.geom_xmat, parked, jnp.asarray(POSES[0]), CFG, kernel=k)
-              for k in ("scan", "pallas", "pallas-shade")]
+    # jitted: op by op, the interpreted Pallas kernels dispatch hundreds of small programs
+    frames = [jax.jit(functools.partial(render, cfg=CFG, kernel=k))(
+        d.geom_xpos, d.geom_xmat, parked, jnp.asarray(POSES[0]))
+        for k in ("scan", "pallas", "pallas-shade")]
     assert (np.asarray(frames[0]["geom_id"]) == -1).all()
     for f in frames[1:]:
         assert set(f) == set(frames[0])

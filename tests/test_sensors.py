@@ -58,9 +58,10 @@ def test_incidence_of_a_facing_wall_and_a_depth_step():
 def test_zero_noise_is_bitwise_exact(roomr_small):
     reset, _, _ = functions()
     state = reset(task(roomr_small[0], 0), 0)
+    observe = jax.jit(S.observe, static_argnums=(5, 6))  # as the episode program runs it
     for k in range(3):
-        seen = S.observe(jax.random.PRNGKey(k), state.obs, jnp.ones(3), jnp.zeros(3),
-                         S.no_noise(), CFG.camera, LATTICE)
+        seen = observe(jax.random.PRNGKey(k), state.obs, jnp.ones(3), jnp.zeros(3),
+                       S.no_noise(), CFG.camera, LATTICE)
         for name in ("rgb", "depth", "pose"):
             a, b = np.asarray(getattr(seen, name)), np.asarray(getattr(state.obs, name))
             assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name

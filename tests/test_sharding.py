@@ -17,7 +17,7 @@ import textwrap
 
 import pytest
 from cli_helpers import TINY as TINY_STAGES
-from cli_helpers import cli, cli_many, read_csv
+from cli_helpers import cli_many, read_csv
 
 from eval import episode as EP
 from eval import results as R
@@ -49,9 +49,64 @@ NOISY = ("--set", "depth_noise=1.5", "--set", "depth_dropout=0.5", "--set", "rgb
          "heading_drift=0.5", "--set", "move_noise=0.02")
 
 
+# Run in the fixture's 4-device interpreter after its `cavr eval` (argv[1]: that eval's
+# arguments as JSON, argv[2]: a scratch run folder, argv[3]: where the JSON result goes). The
+# program's outputs really live on 4 devices (the eval's program again, traced and compiled
+# in this interpreter already), and `sharding.per_device` (shard_map, what `cavr eval` runs on
+# several devices) has no collectives. (Plain `jit` over sharded inputs gives the same rows
+# but inserts all-reduces in every vmapped while_loop; see docs/SCALING.md.)
+PER_DEVICE_CHECK = r"""
+import json, sys
+import numpy as np
+from eval import episode as EP
+from eval import results as R
+from eval.jobs import evaluate as ev
+from eval.scale import sharding
+from eval.bench.episode import collectives
+from eval.cli.main import build_parser, main
+from eval.jobs.runner import episode_keys
+from envs import env as E
+eval_argv, scratch, result = json.loads(sys.argv[1]), sys.argv[2], sys.argv[3]
+assert main(["eval", *eval_argv]) == 0
+out_at = eval_argv.index("--out") + 1
+args = build_parser().parse_args(["eval", *eval_argv[:out_at], scratch, *eval_argv[out_at + 1:]])
+cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
+mesh = sharding.rooms_mesh(4)
+inputs = sharding.placer(mesh)((params, E.tasks_from_dataset(arrays, [0, 1, 2, 3]),
+                                enc, episode_keys(0, arrays["episode_id"][:4])))
+res = {}
+for name, prog in (("per_device", sharding.per_device(EP.episode_program(cfg), mesh)),):
+    compiled = prog.lower(*inputs).compile()
+    out = compiled(*inputs)
+    res[name] = {"devices": len(sharding.mesh_devices(out)),
+                 "shards": len(out["success"].addressable_shards),
+                 "collectives": sum(collectives(compiled).values()),
+                 "rows": R.episode_rows(arrays, [0, 1, 2, 3],
+                                        {k: np.asarray(v) for k, v in out.items()})}
+res["inputs"] = len(inputs[1].start_qpos.sharding.device_set)
+# `cavr sweep` / `cavr ablate` on several devices: a packed sweep program (the episode
+# program's signature, outputs (V, B)) per device, here a cheap stand-in
+import jax, jax.numpy as jnp
+def packed(pv, tasks, enc, keys):
+    q = tasks.start_qpos.sum(-1)
+    return {"v": pv[0][:, None] * q[None] + jax.random.uniform(keys[0], ())}
+pv = (jnp.asarray([0.5, 2.0], jnp.float32), params)
+args = sharding.placer(mesh)((pv,) + inputs[1:])
+got = sharding.per_device(jax.jit(packed), mesh, packed=True)(*args)["v"]
+v = np.asarray(got)
+want = np.stack([np.asarray(packed(pv, jax.tree.map(lambda x: x[i:i + 1], inputs[1]),
+                                   None, inputs[3][i:i + 1])["v"])[:, 0] for i in range(4)], 1)
+res["sweep"] = {"devices": len(sharding.mesh_devices(got)), "shards": len(got.addressable_shards),
+                "shape": list(v.shape), "equal": bool(np.array_equal(v, want))}
+with open(result, "w") as fh:
+    json.dump(res, fh)
+"""
+
+
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory, env4):
     """The 4-room tiny `cavr eval` on 1 and on 4 devices, run at once: (d1, d4) folders.
+    The 4-device interpreter then runs `PER_DEVICE_CHECK` (`per_device.json` beside d4).
     While the 4-device program compiles, the 1-device interpreter also runs the noisy
     evaluation twice with one seed (`noisy_a`, `noisy_b` beside d1): the same compiled
     program, since the noise is traced."""
@@ -62,14 +117,37 @@ def tiny_runs(tmp_path_factory, env4):
         for n in ("noisy_a", "noisy_b")]
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         many = pool.submit(cli_many, *one, env=env4)
-        four = pool.submit(_eval, env4, *TINY, "--devices", "4", "--out", str(d4))
+        four = pool.submit(subprocess.run, [
+            sys.executable, "-c", PER_DEVICE_CHECK,
+            json.dumps([*TINY, "--devices", "4", "--out", str(d4)]), str(tmp / "scratch"),
+            str(tmp / "per_device.json")], capture_output=True, text=True, env=env4)
         runs = many.result() + [four.result()]
     for r in runs:
         assert r.returncode == 0, r.stderr[-3000:]
     return d1, d4
 
 
-def test_sharded_eval_equals_single_device(tmp_path, env4, tiny_runs):
+
+SWEEP_VALUES = ("1", "1.5", "3", "5")
+
+
+@pytest.fixture(scope="module")
+def sweep_runs(tmp_path_factory):
+    """`cavr sweep` of epsilon_d over 4 values of 1 room, then `cavr ablate` of the
+    closer-aligned-retrace row, in one interpreter: the ablation's program is the sweep's (4
+    values of 1 room, every parameter traced), so the compiled program serves both. The
+    folder holds `sweep/` and `ablate/`."""
+    tmp = tmp_path_factory.mktemp("sweep_runs")
+    one = ("--episodes", "1", "--batch", "1", *TINY_STAGES)
+    runs = cli_many(("sweep", "--param", "epsilon_d", "--values", ",".join(SWEEP_VALUES), *one,
+                     "--out", str(tmp / "sweep")),
+                    ("ablate", "--exploration", "cavr", *one, "--out", str(tmp / "ablate")))
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-3000:]
+    return tmp
+
+
+def test_sharded_eval_equals_single_device(tiny_runs):
     d1, d4 = tiny_runs
     # Bitwise: the same text, not just close numbers (one room per device vs four on one
     # device gives the same floats on the CPU backend).
@@ -80,57 +158,8 @@ def test_sharded_eval_equals_single_device(tmp_path, env4, tiny_runs):
     with open(d4 / "episodes.csv") as fh:
         assert [int(r["episode_id"]) for r in csv.DictReader(fh)] == [0, 1, 2, 3]
 
-    # The program's outputs really live on 4 devices (a cache hit for the program above), and
-    # `sharding.per_device` (shard_map, what `cavr eval` runs on several devices) has no
-    # collectives. (Plain `jit` over sharded inputs gives the same rows but inserts
-    # all-reduces in every vmapped while_loop; see docs/SCALING.md.)
-    script = textwrap.dedent(f"""
-        import json, numpy as np
-        from eval import episode as EP
-        from eval import results as R
-        from eval.jobs import evaluate as ev
-        from eval.scale import sharding
-        from eval.bench.episode import collectives
-        from eval.cli.main import build_parser
-        from eval.jobs.runner import episode_keys
-        from envs import env as E
-        args = build_parser().parse_args({list(_eval_cmd(*TINY, "--out", str(tmp_path / "x"))
-                                               [3:])!r})
-        cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
-        mesh = sharding.rooms_mesh(4)
-        inputs = sharding.placer(mesh)((params, E.tasks_from_dataset(arrays, [0, 1, 2, 3]),
-                                        enc, episode_keys(0, arrays["episode_id"][:4])))
-        res = {{}}
-        for name, prog in (("per_device", sharding.per_device(EP.episode_program(cfg), mesh)),):
-            compiled = prog.lower(*inputs).compile()
-            out = compiled(*inputs)
-            res[name] = {{"devices": len(sharding.mesh_devices(out)),
-                         "shards": len(out["success"].addressable_shards),
-                         "collectives": sum(collectives(compiled).values()),
-                         "rows": R.episode_rows(arrays, [0, 1, 2, 3],
-                                                 {{k: np.asarray(v) for k, v in out.items()}})}}
-        res["inputs"] = len(inputs[1].start_qpos.sharding.device_set)
-        # `cavr sweep` / `cavr ablate` on several devices: a packed sweep program (the
-        # episode program's signature, outputs (V, B)) per device, here a cheap stand-in
-        import jax, jax.numpy as jnp
-        def packed(pv, tasks, enc, keys):
-            q = tasks.start_qpos.sum(-1)
-            return {{"v": pv[0][:, None] * q[None] + jax.random.uniform(keys[0], ())}}
-        pv = (jnp.asarray([0.5, 2.0], jnp.float32), params)
-        args = sharding.placer(mesh)((pv,) + inputs[1:])
-        got = sharding.per_device(jax.jit(packed), mesh, packed=True)(*args)["v"]
-        v = np.asarray(got)
-        want = np.stack([np.asarray(packed(pv, jax.tree.map(lambda x: x[i:i + 1], inputs[1]),
-                                           None, inputs[3][i:i + 1])["v"])[:, 0]
-                         for i in range(4)], 1)
-        res["sweep"] = {{"devices": len(sharding.mesh_devices(got)),
-                         "shards": len(got.addressable_shards), "shape": list(v.shape),
-                         "equal": bool(np.array_equal(v, want))}}
-        print(json.dumps(res))
-    """)
-    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env4)
-    assert r.returncode == 0, r.stderr
-    got = json.loads(r.stdout.strip().splitlines()[-1])
+    # (the checks ran in the 4-device interpreter after its eval: `PER_DEVICE_CHECK`)
+    got = json.loads((d4.parent / "per_device.json").read_text())
     assert got["inputs"] == 4
     with open(d1 / "episodes.csv") as fh:
         want = list(csv.DictReader(fh))
@@ -158,17 +187,13 @@ def test_null_agent_sharded_and_bad_device_counts(tmp_path, env4):
         assert len(line) == 1 and line[0].count(". ") == 0 and line[0].endswith(".")
 
 
-def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, tiny_runs):
+def test_sweep_is_one_program_that_equals_separate_evaluations(sweep_runs, tiny_runs):
     """`cavr sweep`: 4 values of 1 room in one vmapped program (every parameter is traced, so
     sweeping epsilon_d or match_weights is one compiled program); its summary is the mean of
     its rows, and the value 1.5 (the default) gives what `cavr eval` gave on that episode (the
     first row of the 4-room run above)."""
-    sw = tmp_path / "sweep"
-    values = ("1", "1.5", "3", "5")
-    r = subprocess.run([sys.executable, "-m", "eval.cli.main", "sweep", "--param", "epsilon_d",
-                        "--values", ",".join(values), "--episodes", "1", "--batch", "1",
-                        *TINY_STAGES, "--out", str(sw)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    sw = sweep_runs / "sweep"
+    values = SWEEP_VALUES
     summary = read_csv(sw / "sweep.csv")
     assert [row["epsilon_d"] for row in summary] == list(values)
     rows = read_csv(sw / "sweep_episodes.csv")
@@ -193,16 +218,13 @@ def test_sweep_is_one_program_that_equals_separate_evaluations(tmp_path, tiny_ru
     assert steps[1.0] >= steps[5.0]
 
 
-def test_ablation_table_has_every_cell(tmp_path, tiny_runs):
+def test_ablation_table_has_every_cell(sweep_runs, tiny_runs):
     """`cavr ablate`: the closer-aligned-retrace row under the four matching weights is one
-    sweep program over the weight modes, the sweep's program above (4 values of 1 room; a
-    compile-cache hit). Its cell with the default weights is what `cavr eval` gave on that
+    sweep program over the weight modes, the sweep's program above (4 values of 1 room), run
+    after the sweep in its interpreter, so the compiled program is reused. Its cell with the default weights is what `cavr eval` gave on that
     episode. (The coverage and semantic rows are that program with another walk: the walks
     are tested in tests/test_walkthrough.py and tests/test_semantic.py.)"""
-    out = tmp_path / "ablate"
-    r = cli("ablate", "--exploration", "cavr", "--episodes", "1", "--batch", "1", *TINY_STAGES,
-            "--out", str(out))
-    assert r.returncode == 0, r.stderr
+    out = sweep_runs / "ablate"
     md = (out / "ablation.md").read_text()
     body = [x for x in md.splitlines() if x.startswith("| closer")]
     assert len(body) == 4 and all(x.count("[") == 4 for x in body), md

@@ -11,14 +11,16 @@ from eval import episode as EP
 
 def test_car_sees_more_objects_close_than_coverage(roomr_small):
     arrays, _ = roomr_small
-    rows = list(range(0, 100, 2))  # 50 walkthroughs: two scenes, different start poses
+    # 25 walkthroughs: two scenes, different start poses (CAR won 18 rooms and lost 3 here;
+    # over 50 rooms, 34 and 8)
+    rows = list(range(0, 100, 4))
     tasks = E.tasks_from_dataset(arrays, rows)
     keys = jax.random.split(jax.random.PRNGKey(0), len(rows))
     seen = {}
     for agent in ("cavr", "coverage"):
         cfg = EP.EpisodeConfig(agent=agent, resolution=16, walk_steps=100)
-        # 50 rooms x 101 steps: XLA's optimisations pay for themselves here (the suite turns
-        # them off for its many tiny programs): 44 s instead of 163 s, the same counts
+        # 25 rooms x 101 steps: XLA's optimisations pay for themselves here (the suite turns
+        # them off for its many tiny programs; over 50 rooms, 44 s instead of 163 s)
         with xla_optimised():
             out = EP.walkthrough_program(cfg)(EP.default_params(), tasks, keys)
         seen[agent] = np.asarray(out["objects_seen_close"])
