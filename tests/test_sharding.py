@@ -127,7 +127,6 @@ def tiny_runs(tmp_path_factory, env4):
     return d1, d4
 
 
-
 SWEEP_VALUES = ("1", "1.5", "3", "5")
 
 
