@@ -74,15 +74,13 @@ cfg, params, arrays, n, _, enc, _ = ev.prepare(args, "eval")
 mesh = sharding.rooms_mesh(4)
 inputs = sharding.placer(mesh)((params, E.tasks_from_dataset(arrays, [0, 1, 2, 3]),
                                 enc, episode_keys(0, arrays["episode_id"][:4])))
-res = {}
-for name, prog in (("per_device", sharding.per_device(EP.episode_program(cfg), mesh)),):
-    compiled = prog.lower(*inputs).compile()
-    out = compiled(*inputs)
-    res[name] = {"devices": len(sharding.mesh_devices(out)),
-                 "shards": len(out["success"].addressable_shards),
-                 "collectives": sum(collectives(compiled).values()),
-                 "rows": R.episode_rows(arrays, [0, 1, 2, 3],
-                                        {k: np.asarray(v) for k, v in out.items()})}
+compiled = sharding.per_device(EP.episode_program(cfg), mesh).lower(*inputs).compile()
+out = compiled(*inputs)
+res = {"per_device": {"devices": len(sharding.mesh_devices(out)),
+                      "shards": len(out["success"].addressable_shards),
+                      "collectives": sum(collectives(compiled).values()),
+                      "rows": R.episode_rows(arrays, [0, 1, 2, 3],
+                                             {k: np.asarray(v) for k, v in out.items()})}}
 res["inputs"] = len(inputs[1].start_qpos.sharding.device_set)
 # `cavr sweep` / `cavr ablate` on several devices: a packed sweep program (the episode
 # program's signature, outputs (V, B)) per device, here a cheap stand-in
@@ -163,10 +161,10 @@ def test_sharded_eval_equals_single_device(tiny_runs):
     with open(d1 / "episodes.csv") as fh:
         want = list(csv.DictReader(fh))
     assert got["sweep"] == {"devices": 4, "shards": 4, "shape": [2, 4], "equal": True}
-    for name in ("per_device",):
-        assert got[name]["devices"] == 4 and got[name]["shards"] == 4, name
-        exact = [json.dumps({k: float(v) for k, v in row.items()}) for row in got[name]["rows"]]
-        assert exact == [json.dumps({k: float(v) for k, v in row.items()}) for row in want], name
+    assert got["per_device"]["devices"] == 4 and got["per_device"]["shards"] == 4
+    exact = [json.dumps({k: float(v) for k, v in row.items()})
+             for row in got["per_device"]["rows"]]
+    assert exact == [json.dumps({k: float(v) for k, v in row.items()}) for row in want]
     assert got["per_device"]["collectives"] == 0
 
 
@@ -192,13 +190,12 @@ def test_sweep_is_one_program_that_equals_separate_evaluations(sweep_runs, tiny_
     its rows, and the value 1.5 (the default) gives what `cavr eval` gave on that episode (the
     first row of the 4-room run above)."""
     sw = sweep_runs / "sweep"
-    values = SWEEP_VALUES
     summary = read_csv(sw / "sweep.csv")
-    assert [row["epsilon_d"] for row in summary] == list(values)
+    assert [row["epsilon_d"] for row in summary] == list(SWEEP_VALUES)
     rows = read_csv(sw / "sweep_episodes.csv")
     assert len(rows) == 4 and (sw / "sweep.png").stat().st_size > 10_000
     metrics = json.loads((sw / "metrics.json").read_text())
-    for v in values:
+    for v in SWEEP_VALUES:
         sel = [x for x in rows if float(x["epsilon_d"]) == float(v)]
         mean = sum(float(x["success"]) for x in sel) / len(sel)
         assert abs(metrics["sweep/by_value"][v]["unshuffle/success"]["mean"] - mean) < 1e-9
@@ -220,9 +217,10 @@ def test_sweep_is_one_program_that_equals_separate_evaluations(sweep_runs, tiny_
 def test_ablation_table_has_every_cell(sweep_runs, tiny_runs):
     """`cavr ablate`: the closer-aligned-retrace row under the four matching weights is one
     sweep program over the weight modes, the sweep's program above (4 values of 1 room), run
-    after the sweep in its interpreter, so the compiled program is reused. Its cell with the default weights is what `cavr eval` gave on that
-    episode. (The coverage and semantic rows are that program with another walk: the walks
-    are tested in tests/test_walkthrough.py and tests/test_semantic.py.)"""
+    after the sweep in its interpreter, so the compiled program is reused. Its cell with the
+    default weights is what `cavr eval` gave on that episode. (The coverage and semantic rows
+    are that program with another walk: the walks are tested in tests/test_walkthrough.py and
+    tests/test_semantic.py.)"""
     out = sweep_runs / "ablate"
     md = (out / "ablation.md").read_text()
     body = [x for x in md.splitlines() if x.startswith("| closer")]
