@@ -8,6 +8,14 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="cavr
 # Tests run tiny episodes, where XLA's optimisation passes cost far more than they save: the
 # tiny episode program compiles in about half the time and gives identical results.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# XLA's while-loop passes re-run in every round of its simplification fixed point (about 19
+# rounds for the episode program); they cost about 9% of the tiny episode program's compile
+# and change no result bitwise (the same holds with them, tests/test_sharding.py compares runs
+# of one setting). Appended to any XLA_FLAGS already set; `env4` keeps them.
+SKIPPED_XLA_PASSES = ("--xla_disable_hlo_passes=while-loop-invariant-code-motion,"
+                      "simplify-while-loops,while-loop-constant-sinking")
+if "xla_disable_hlo_passes" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + SKIPPED_XLA_PASSES).strip()
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -43,7 +51,7 @@ def env4():
     from eval.scale import multihost
 
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               XLA_FLAGS=f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=4",
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     for k in multihost.ENV_VARS + (multihost.AUTO_VAR,):
         env.pop(k, None)

@@ -26,7 +26,10 @@ def test_main_job_quick_default_solves_some_episodes(tmp_path):
     # the README's `cavr eval`, with its quick default and XLA's optimisations on, as a user
     # runs it (the suite turns them off for its tiny programs, tests/conftest.py; here they
     # repay their compile: 8 quick episodes in 78 s instead of 88 s, the same rows)
-    r = _eval("--out", str(out), env=dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="0"))
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                     if not f.startswith("--xla_disable_hlo_passes"))
+    r = _eval("--out", str(out), env=dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="0",
+                                          XLA_FLAGS=flags))
     assert r.returncode == 0, r.stderr
     rows = _csv(out / "episodes.csv")
     metrics = json.loads((out / "metrics.json").read_text())

@@ -405,7 +405,7 @@ def test_two_real_processes_share_a_folder(tmp_path, env4):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(env4, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    env = dict(env4, XLA_FLAGS=env4["XLA_FLAGS"].replace("count=4", "count=2"),
                JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2")
     procs = [subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(tmp_path / "run")],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
