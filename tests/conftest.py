@@ -8,10 +8,10 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="cavr
 # Tests run tiny episodes, where XLA's optimisation passes cost far more than they save: the
 # tiny episode program compiles in about half the time and gives identical results.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
-# XLA's while-loop passes re-run in every round of its simplification fixed point (about 19
-# rounds for the episode program); they cost about 9% of the tiny episode program's compile
-# and change no result bitwise (the same holds with them, tests/test_sharding.py compares runs
-# of one setting). Appended to any XLA_FLAGS already set; `env4` keeps them.
+# XLA's three while-loop passes run again in each of the ~19 rounds of its simplification
+# fixed point: skipping them takes about 9% off the tiny episode program's compile, with the
+# same outputs bitwise (docs/PERFORMANCE.md#compile). Appended to any XLA_FLAGS already set;
+# `env4` keeps them; the main job's test drops them (it runs XLA's whole pipeline).
 SKIPPED_XLA_PASSES = ("--xla_disable_hlo_passes=while-loop-invariant-code-motion,"
                       "simplify-while-loops,while-loop-constant-sinking")
 if "xla_disable_hlo_passes" not in os.environ.get("XLA_FLAGS", ""):
