@@ -1,10 +1,16 @@
+import atexit
 import os
+import shutil
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # One persistent XLA compilation cache for the session (the CLI tests run subprocesses that
 # compile the same episode programs; a cache hit turns a minute of compiling into seconds).
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="cavr-xla-cache-"))
+# The process that makes it (pytest's main process; the xdist workers inherit the variable)
+# removes it when it exits.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="cavr-xla-cache-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 # Tests run tiny episodes, where XLA's optimisation passes cost far more than they save: the
 # tiny episode program compiles in about half the time and gives identical results.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
