@@ -4,6 +4,11 @@ import csv
 import subprocess
 import sys
 
+# XLA passes the suite's programs skip (tests/conftest.py; docs/PERFORMANCE.md#compile): the
+# three while-loop passes of XLA's simplification fixed point.
+SKIPPED_XLA_PASSES = ("--xla_disable_hlo_passes=while-loop-invariant-code-motion,"
+                      "simplify-while-loops,while-loop-constant-sinking")
+
 # Tiny stages and frames: the episode program compiles as usual but runs in seconds.
 TINY = ["--set", "resolution=16", "--set", "walk_steps=30", "--set", "unshuffle_steps=30",
         "--set", "rearrange_steps=60", "--set", "settle_steps=20", "--set", "diff_capacity=512"]

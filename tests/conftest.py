@@ -18,8 +18,8 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 # fixed point: skipping them takes about 9% off the tiny episode program's compile, with the
 # same outputs bitwise (docs/PERFORMANCE.md#compile). Appended to any XLA_FLAGS already set;
 # `env4` keeps them; the main job's test drops them (it runs XLA's whole pipeline).
-SKIPPED_XLA_PASSES = ("--xla_disable_hlo_passes=while-loop-invariant-code-motion,"
-                      "simplify-while-loops,while-loop-constant-sinking")
+from cli_helpers import SKIPPED_XLA_PASSES  # noqa: E402
+
 if "xla_disable_hlo_passes" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + SKIPPED_XLA_PASSES).strip()
 

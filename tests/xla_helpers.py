@@ -2,7 +2,9 @@
 
 The suite turns them off (tests/conftest.py): most test programs are tiny, and compile in
 about half the time without them. A program that runs many steps over many rooms runs
-several times faster with them, for more than they cost to compile."""
+several times faster with them, for more than they cost to compile. (The while-loop passes
+the suite skips through XLA_FLAGS, `cli_helpers.SKIPPED_XLA_PASSES`, stay skipped in-process:
+XLA reads its flags once, when the backend starts.)"""
 
 import contextlib
 
