@@ -209,15 +209,18 @@ def insert_points(
         # A new voxel (an empty entry ends its probe chain) with the buffer already full.
         full_drop = at_empty & (count >= c)
         claim_mask = at_empty & ~full_drop
-        claim = jnp.full((t,), n, jnp.int32).at[jnp.where(claim_mask, pos, t)].min(idx, mode="drop")
-        champ = claim[pos]
+        # Claims go into the table itself, coded below -1 (``idx - n - 1``) so that a scatter-min
+        # over the empty (-1) entries keeps the lowest claimant: no table-sized scratch array.
+        table = table.at[jnp.where(claim_mask, pos, t)].min(idx - (n + 1), mode="drop")
+        champ = table[pos] + (n + 1)
         winner = claim_mask & (champ == idx)
         slot = count + jnp.cumsum(winner.astype(jnp.int32)) - 1
         fits = winner & (slot < c)
         champ_fits = fits[jnp.minimum(champ, n - 1)]
         mate = claim_mask & ~winner & jnp.all(key[jnp.minimum(champ, n - 1)] == key, axis=-1)
         dropped = full_drop | (winner & ~fits) | (mate & ~champ_fits)
-        table = table.at[jnp.where(fits, pos, t)].set(slot, mode="drop")
+        # Each claimed entry has one winner: it takes its slot, or stays empty if it did not fit.
+        table = table.at[jnp.where(winner, pos, t)].set(jnp.where(fits, slot, -1), mode="drop")
         voxel = voxel.at[jnp.where(fits, slot, c)].set(key, mode="drop")
         slot_of = jnp.where(fits, slot, slot_of)
         resolved = (pending & same) | fits | mate | dropped

@@ -128,19 +128,41 @@ def _combine(left, right):
 
 def _sweep(dist: Array, free: Array, enter: Array | None = None) -> Array:
     """Exact straight-run relaxation ``D(p,h) = min_k sum(enter) + D(p + k d_h, h)`` per
-    heading (``enter``: the cost of moving into each cell, 1 by default)."""
+    heading (``enter``: the cost of moving into each cell, 1 by default).
+
+    The headings share scans: the ones that look ahead (+x, +y) are flipped, which is what
+    ``associative_scan(reverse=True)`` does inside, and on a square lattice the y headings
+    are transposed, so one scan does all four (else one for x and one for y); the result is
+    the four separate scans' bit for bit, in a quarter (a half) of the operations."""
     big = jnp.float32(UNREACHABLE)
     cost = jnp.where(free, 1.0 if enter is None else enter, big).astype(jnp.float32)
     f_next_x = jnp.pad(cost[1:, :], ((0, 1), (0, 0)), constant_values=big)  # cost[a+1, b]
     f_prev_x = jnp.pad(cost[:-1, :], ((1, 0), (0, 0)), constant_values=big)  # cost[a-1, b]
     f_next_y = jnp.pad(cost[:, 1:], ((0, 0), (0, 1)), constant_values=big)
     f_prev_y = jnp.pad(cost[:, :-1], ((0, 0), (1, 0)), constant_values=big)
-    specs = ((f_next_x, 0, True), (f_next_y, 1, True), (f_prev_x, 0, False), (f_prev_y, 1, False))
-    out = []
-    for h, (c, axis, reverse) in enumerate(specs):  # static: 4 headings
-        a, _ = lax.associative_scan(_combine, (dist[..., h], c), reverse=reverse, axis=axis)
-        out.append(a)
-    return jnp.stack(out, axis=-1)
+    # (heading, its entry costs, the axis it moves along, whether it is flipped)
+    specs = ((0, f_next_x, 0, True), (1, f_next_y, 1, True), (2, f_prev_x, 0, False),
+             (3, f_prev_y, 1, False))
+    square = dist.shape[0] == dist.shape[1]
+
+    def to_x(x, axis, flip):  # the heading's run forward, along axis 0 when square
+        x = jnp.swapaxes(x, 0, 1) if axis == 1 and square else x
+        return lax.rev(x, (0 if square else axis,)) if flip else x
+
+    def from_x(x, axis, flip):
+        x = lax.rev(x, (0 if square else axis,)) if flip else x
+        return jnp.swapaxes(x, 0, 1) if axis == 1 and square else x
+
+    groups = [specs] if square else [[s for s in specs if s[2] == ax] for ax in (0, 1)]
+    out = {}
+    for group in groups:
+        axis = 0 if square else group[0][2]
+        d = jnp.stack([to_x(dist[..., h], ax, flip) for h, _, ax, flip in group])
+        c = jnp.stack([to_x(cst, ax, flip) for _, cst, ax, flip in group])
+        a, _ = lax.associative_scan(_combine, (d, c), axis=axis + 1)
+        for k, (h, _, ax, flip) in enumerate(group):
+            out[h] = from_x(a[k], ax, flip)
+    return jnp.stack([out[h] for h in range(4)], axis=-1)
 
 
 def _rotations(dist: Array) -> Array:

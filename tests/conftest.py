@@ -11,6 +11,9 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="cavr-xla-cache-")
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+    # eval.jobs.program_cache keeps the lowered programs beside it
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"] + "-programs",
+                    ignore_errors=True)
 # Tests run tiny episodes, where XLA's optimisation passes cost far more than they save: the
 # tiny episode program compiles in about half the time and gives identical results.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")

@@ -102,9 +102,11 @@ def test_foreign_encoder_checkpoint_is_one_sentence(tmp_path):
 
 
 def test_compiled_programs_are_cached_on_disk(tmp_path, monkeypatch):
-    """The second run of a config loads the episode program from $CAVR_CACHE/jax and gives
-    the same rows; CAVR_JIT_CACHE=0 sets no cache."""
-    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    """The second run of a config loads the episode program from $CAVR_CACHE/jax, and its
+    lowered form from $CAVR_CACHE/jax-programs (no tracing), and gives the same rows;
+    CAVR_JIT_CACHE=0 sets no cache."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JAX_COMPILATION_CACHE_DIR", "CAVR_PROGRAM_CACHE")}
     env.update(CAVR_CACHE=str(tmp_path / "cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     args = ("--agent", "null", "--episodes", "4", "--batch", "4")
     first = _eval(*args, "--out", str(tmp_path / "a"), env=env)
@@ -116,8 +118,9 @@ def test_compiled_programs_are_cached_on_disk(tmp_path, monkeypatch):
     # what the run is doing while the program compiles (or loads), on stderr
     assert "eval null: compiling the episode program (" in first.stderr
     assert re.search(r"eval null: compiled in \d+\.\d s", first.stderr), first.stderr
-    assert re.search(r"eval null: loaded from the compilation cache in \d+\.\d s",
-                     second.stderr), second.stderr
+    assert os.listdir(tmp_path / "cache" / "jax-programs")  # the lowered episode program
+    assert re.search(r"eval null: loaded from the compilation cache \(the lowered program from "
+                     r"the program cache: not traced\) in \d+\.\d s", second.stderr), second.stderr
     assert (tmp_path / "a" / "episodes.csv").read_text() == (
         tmp_path / "b" / "episodes.csv").read_text()
     import jax

@@ -79,6 +79,48 @@ def test_distance_matches_dijkstra_batched(batch):
     assert n_unreach > 0 and dist[dist < P.UNREACHABLE].max() > 15  # non-trivial cases
 
 
+def _min_plus(left, right):
+    a_l, c_l = left
+    a_r, c_r = right
+    return jnp.minimum(a_r, c_r + a_l), jnp.minimum(c_r + c_l, P.UNREACHABLE)
+
+
+def _round_of_four_scans(dist, free, enter=None):
+    """One Bellman round with its straight-run sweep as four separate scans (one a heading)."""
+    left, right, back = (jnp.roll(dist, k, axis=-1) for k in (-1, 1, 2))
+    dist = jnp.minimum(jnp.minimum(dist, 1.0 + jnp.minimum(left, right)), 2.0 + back)
+    cost = jnp.where(free, 1.0 if enter is None else enter, P.UNREACHABLE).astype(jnp.float32)
+    big = jnp.float32(P.UNREACHABLE)
+    nxt_x = jnp.pad(cost[1:, :], ((0, 1), (0, 0)), constant_values=big)
+    prv_x = jnp.pad(cost[:-1, :], ((1, 0), (0, 0)), constant_values=big)
+    nxt_y = jnp.pad(cost[:, 1:], ((0, 0), (0, 1)), constant_values=big)
+    prv_y = jnp.pad(cost[:, :-1], ((0, 0), (1, 0)), constant_values=big)
+    out = []
+    for h, (c, axis, rev) in enumerate(((nxt_x, 0, True), (nxt_y, 1, True), (prv_x, 0, False),
+                                        (prv_y, 1, False))):
+        out.append(jax.lax.associative_scan(_min_plus, (dist[..., h], c), reverse=rev,
+                                            axis=axis)[0])
+    return jnp.minimum(jnp.stack(out, -1), P.UNREACHABLE)
+
+
+@pytest.mark.parametrize("shape", [(12, 12), (13, 11)])
+def test_shared_scans_equal_four_scans_and_dijkstra(shape):
+    # the sweep shares its scans between headings (one scan on a square lattice, two on
+    # another): bit for bit the four separate scans', and the distances Dijkstra's
+    rng = np.random.default_rng(3)
+    free, goal = random_layout(rng, shape, 0.25)
+    free_j, d0 = jnp.asarray(free), jnp.asarray(np.where(goal, 0.0, P.UNREACHABLE), jnp.float32)
+    enter = jnp.asarray(np.where(rng.random(shape) < 0.3, 3.0, 1.0), jnp.float32)
+    for e in (None, enter):
+        d = d0
+        for _ in range(4):  # a few rounds, so that the inputs are not only 0 and UNREACHABLE
+            want = np.asarray(_round_of_four_scans(d, free_j, e))
+            d = P.bellman_round(d, free_j, e)
+            np.testing.assert_array_equal(np.asarray(d), want)
+    got = np.asarray(dist_single(free_j, jnp.asarray(goal), N_ITERS))
+    assert_matches(got, ref_dijkstra(free, goal))
+
+
 def test_greedy_reaches_goal_in_exactly_dist_steps(batch):
     free, goal, dist = batch
     rng = np.random.default_rng(1)

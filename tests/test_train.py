@@ -222,3 +222,52 @@ def test_bench_runs_at_tiny_size(tmp_path, capsys):
     assert record["train_pairs_per_s"] > 0 and record["embed_clouds_per_s"] > 0
     assert record["batch"] == 2 and record["device"].startswith("cpu")
     assert "pairs/s" in capsys.readouterr().out
+    assert record["host_loop_pairs_per_s"] > 0 and record["device_scan_pairs_per_s"] > 0
+
+
+def test_epoch_chunks_cover_the_shuffle_once():
+    order = np.random.default_rng(3).permutation(50)
+    chunks = train_encoder.epoch_chunks(order, batch_size=4, steps_per_epoch=12, chunk=5)
+    assert [idx.shape for idx, _ in chunks] == [(5, 4)] * 3
+    live = np.concatenate([lv for _, lv in chunks])
+    assert live.tolist() == [True] * 12 + [False] * 3
+    rows = np.concatenate([idx for idx, _ in chunks])[live]
+    np.testing.assert_array_equal(rows, np.sort(order[:48].reshape(12, 4), axis=1))
+
+
+def test_scanned_steps_equal_the_step_loop():
+    """make_train_steps (pairs on the device, padded chunks) takes exactly the steps of
+    make_train_step fed batch by batch, and a skipped step changes nothing."""
+    import jax
+    import jax.numpy as jnp
+
+    from cavr_jax.pointnet2 import init_encoder
+
+    rng = np.random.default_rng(0)
+    n, batch = 24, 4
+    pts = lambda: (0.1 * rng.normal(size=(n, TINY.num_points, 3))).astype(np.float32)
+    val = lambda: rng.uniform(size=(n, TINY.num_points)) > 0.2
+    data = (pts(), val(), pts(), val(), (np.arange(n) % 2).astype(np.int32))
+    opt = train_encoder.make_optimizer()
+    chunks = train_encoder.epoch_chunks(rng.permutation(n), batch, steps_per_epoch=5, chunk=3)
+    params = init_encoder(TINY, 0)
+    state = (params, opt.init(params))
+    step = train_encoder.make_train_step(TINY, opt)
+    looped = jax.tree.map(jnp.copy, state)
+    want = []
+    for idx, live in chunks:
+        for row in idx[live]:
+            *looped, loss = step(*looped, tuple(jnp.asarray(a[row]) for a in data))
+            want.append(float(loss))
+    steps = train_encoder.make_train_steps(TINY, opt)
+    scanned, got = jax.tree.map(jnp.copy, state), []
+    for idx, live in chunks:
+        *scanned, loss = steps(*scanned, jax.device_put(data), idx, live)
+        got.extend(np.asarray(loss)[live].tolist())
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(scanned), jax.tree.leaves(looped)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    none = np.zeros(3, bool)
+    *same, _ = steps(*jax.tree.map(jnp.copy, state), jax.device_put(data), chunks[0][0], none)
+    for a, b in zip(jax.tree.leaves(same), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

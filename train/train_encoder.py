@@ -4,9 +4,12 @@
 
 Loss, on the cosine similarity ``s`` of the two unit embeddings of a pair:
 ``(1 - s)^2`` for a positive pair, ``max(0, s - margin)^2`` for a negative one (mean over
-the batch). Adam (lr 1e-3, b1 0.9, b2 0.999, eps 1e-8); one jit-compiled step per batch of
-``batch_size`` pairs (the remainder of an epoch's shuffle is dropped: fixed shapes). The
-test pairs are evaluated every ``eval_every`` epochs and after the last one.
+the batch). Adam (lr 1e-3, b1 0.9, b2 0.999, eps 1e-8); one step per batch of ``batch_size``
+pairs (the remainder of an epoch's shuffle is dropped: fixed shapes). The training pairs are
+sent to the device once, and each device call is a ``lax.scan`` of ``STEPS_PER_CALL`` steps
+that gathers its batches there (``make_train_steps``): no per-step transfer or dispatch, the
+same steps as ``make_train_step`` fed one batch at a time (tests). The test pairs are
+evaluated every ``eval_every`` epochs and after the last one.
 
 The run folder::
 
@@ -33,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax import lax
 
 from cavr_jax.encoder_io import ENCODER_SUBDIR, save_encoder
 from cavr_jax.pointnet2 import EncoderConfig, PointNet2Encoder, encode_batch, init_encoder
@@ -53,6 +57,7 @@ MARGIN = 0.3
 DEFAULT_EPOCHS = 100
 DEFAULT_BATCH = 64
 EVAL_BATCH = 256
+STEPS_PER_CALL = 100  # training steps a device call scans (progress between calls)
 DEFAULT_CONFIG = EncoderConfig()
 
 
@@ -89,15 +94,62 @@ def make_optimizer() -> optax.GradientTransformation:
     return optax.adam(**ADAM)
 
 
+def _update(params, opt_state, batch, config: EncoderConfig, optimizer, margin: float):
+    """One Adam step on ``batch``: (params, opt_state, loss)."""
+    loss, grads = jax.value_and_grad(pair_loss)(params, config, batch, margin)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss
+
+
 def make_train_step(config: EncoderConfig, optimizer, margin: float = MARGIN):
     """A jit-compiled ``step(params, opt_state, batch) -> (params, opt_state, loss)``."""
 
     def step(params, opt_state, batch):
-        loss, grads = jax.value_and_grad(pair_loss)(params, config, batch, margin)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss
+        return _update(params, opt_state, batch, config, optimizer, margin)
 
     return jax.jit(step, donate_argnums=(0, 1))
+
+
+def make_train_steps(config: EncoderConfig, optimizer, margin: float = MARGIN):
+    """A jit-compiled ``steps(params, opt_state, data, order, live) -> (params, opt_state,
+    losses)``: a ``lax.scan`` of training steps on pairs held on the device.
+
+    ``data`` is the device-resident tuple (points_a (P, N, 3), valid_a (P, N), points_b,
+    valid_b, label (P,)) of the training pairs; row ``k`` of ``order`` (K, B) int32 holds the
+    pair indices of step ``k``, which runs only where ``live[k]`` (a padded step is skipped,
+    so chunks of one length cover an epoch of any length and compile once). Each step is
+    ``make_train_step``'s, on ``data``'s rows ``order[k]``.
+    """
+
+    def steps(params, opt_state, data, order, live):
+        def body(carry, row):
+            idx, run = row
+            batch = jax.tree.map(lambda a: jnp.take(a, idx, axis=0), data)
+            update = lambda c: _update(*c, batch, config, optimizer, margin)
+            skip = lambda c: (*c, jnp.float32(0.0))
+            params, opt_state, loss = lax.cond(run, update, skip, carry)
+            return (params, opt_state), loss
+
+        (params, opt_state), losses = lax.scan(body, (params, opt_state), (order, live))
+        return params, opt_state, losses
+
+    return jax.jit(steps, donate_argnums=(0, 1))
+
+
+def epoch_chunks(order: np.ndarray, batch_size: int, steps_per_epoch: int,
+                 chunk: int = STEPS_PER_CALL) -> list[tuple[np.ndarray, np.ndarray]]:
+    """An epoch's shuffle cut into ``make_train_steps`` calls of ``chunk`` steps each:
+    [(order (chunk, B) int32, live (chunk,) bool)], each step's indices sorted (as the
+    pairs are stored), the last chunk padded with skipped steps."""
+    idx = np.sort(order[: steps_per_epoch * batch_size].reshape(steps_per_epoch, batch_size),
+                  axis=1).astype(np.int32)
+    chunk = max(1, min(chunk, steps_per_epoch))
+    n_calls = -(-steps_per_epoch // chunk)
+    pad = n_calls * chunk - steps_per_epoch
+    idx = np.concatenate([idx, np.zeros((pad, batch_size), np.int32)])
+    live = np.arange(n_calls * chunk) < steps_per_epoch
+    return [(idx[i * chunk:(i + 1) * chunk], live[i * chunk:(i + 1) * chunk])
+            for i in range(n_calls)]
 
 
 def pair_similarity(params, config: EncoderConfig, split: PairSplit, batch: int = EVAL_BATCH,
@@ -223,10 +275,13 @@ def train_and_evaluate(out_dir, pairs: int = 77000, epochs: int = DEFAULT_EPOCHS
     if restored is not None:
         params, opt_state, start_epoch, history = restored
         params, opt_state = jax.tree.map(jnp.asarray, (params, opt_state))
-    step = make_train_step(config, optimizer, margin)
+    steps = make_train_steps(config, optimizer, margin)
     steps_per_epoch = len(train) // batch_size
     stop_epoch = epochs if max_epochs_this_call is None else min(
         epochs, start_epoch + max_epochs_this_call)
+    # The training pairs stay on the device; each call scans STEPS_PER_CALL steps.
+    data = jax.device_put((train.points_a, train.valid_a, train.points_b, train.valid_b,
+                           train.label))
 
     bar = None
     if progress and stop_epoch > start_epoch:
@@ -239,17 +294,14 @@ def train_and_evaluate(out_dir, pairs: int = 77000, epochs: int = DEFAULT_EPOCHS
         order = np.random.default_rng([seed, epoch]).permutation(len(train))
         losses = []
         t_epoch = time.perf_counter()
-        for i in range(steps_per_epoch):
-            idx = np.sort(order[i * batch_size:(i + 1) * batch_size])
-            batch = (train.points_a[idx], train.valid_a[idx], train.points_b[idx],
-                     train.valid_b[idx], train.label[idx])
-            params, opt_state, loss = step(params, opt_state, jax.tree.map(jnp.asarray, batch))
+        for idx, live in epoch_chunks(order, batch_size, steps_per_epoch):
+            params, opt_state, loss = steps(params, opt_state, data, idx, live)
+            loss = np.asarray(loss)[live]  # waits for the call: the bar shows real progress
             losses.append(loss)
             if bar is not None:
-                bar.update(1)
-                if i % 20 == 0:
-                    bar.set_postfix(epoch=epoch + 1, loss=f"{float(loss):.4f}")
-        mean_loss = float(np.mean(np.asarray(jax.device_get(losses))))
+                bar.update(int(live.sum()))
+                bar.set_postfix(epoch=epoch + 1, loss=f"{float(loss[-1]):.4f}")
+        mean_loss = float(np.mean(np.concatenate(losses)))
         history["train_seconds"].append(time.perf_counter() - t_epoch)
         history["loss"].append(mean_loss)
         if (epoch + 1) % eval_every == 0 or epoch + 1 == epochs:

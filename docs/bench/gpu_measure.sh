@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
 # The GPU measurement script of issues 22 and 24 (kept here because the ignored .whl/ folder
 # does not survive a fresh checkout). To use it: make .whl/ (ignored) with the cp312 wheels of
-# mujoco==3.17.0, mujoco-mjx==3.17.0, glfw, pyopengl, websockets and trimesh, copy this file to
+# mujoco==3.17.0, mujoco-mjx==3.17.0, glfw, pyopengl, websockets, trimesh and flatbuffers, copy this file to
 # .whl/gpu26.sh and the committed tree to .whl/cur (with its commit in .whl/cur/COMMIT); then, on
 # the device, in the repo root:
 #   PHASE=E LIMIT=540 bash .whl/gpu26.sh > $OUT/stdout.txt 2>&1
+# Order for the next GPU (issue 24): F first (the shipped encoder decides the final tables), then
+# T1 and T2 with that encoder shipped, then E.
+# Phases: E (benchmarks; render64 last, it was measured in session 20), F (encoder), B (hard
+# level, paper preset), T1 and T2 (the README's
+# final tables, issue 24 item 5).
 # Runs the snapshot .whl/cur (a copy of the committed tree), writes every job's output under
 # /tmp/work and, after each job, packs it into $OUT/results.tgz (so a killed call returns what
 # finished).  SKIP="name ..." skips jobs.  TINY=1 runs every job at tiny sizes (CPU check).
@@ -36,7 +41,11 @@ $PY -c "import jax; print('jax', jax.__version__, jax.devices())" 2>&1 | tee -a 
 (cd .whl/cur && cat COMMIT 2>/dev/null) | tee -a "$W/gpu.txt"
 
 pack() {
-  tar -czf "$OUT/results.tgz.tmp" -C "$W" . 2>/dev/null && mv "$OUT/results.tgz.tmp" "$OUT/results.tgz"
+  # without the encoder's pair cache (pairs.npz, ~0.5 GB at 77K pairs): a file over 16 MiB
+  # does not come back, and in session 20 the whole phase F archive was lost that way
+  tar -czf "$OUT/results.tgz.tmp" --exclude='*.npz' -C "$W" . 2>/dev/null \
+    && mv "$OUT/results.tgz.tmp" "$OUT/results.tgz"
+  ls -l "$OUT/results.tgz" 2>/dev/null | awk '{print "   results.tgz:", $5, "bytes"}'
 }
 
 # job NAME MIN_SECONDS CMD... : runs CMD with the time that is left, if at least MIN_SECONDS is
@@ -57,26 +66,37 @@ job() {
 }
 
 if [ "$TINY" = 1 ]; then
-  RB=8; RR=32; EP=4; EB=4; SB=2; SV=0.5,1; NB=2; PAIRS=200; EPOCHS=1; PR=quick
+  RB=8; RR=32; EP=4; EB=4; SB=2; SV=0.5,1; NB=2; PAIRS=200; EPOCHS=1; CMP=40; PR=quick; TV=1,2; TB=4
 else
   RB=2048; RR=64; EP=1000; EB=500; SB=50; SV=0.5,0.75,1,1.25,1.5,1.75,2,2.25,2.5,2.75,3,3.5,4
-  PAIRS=77000; EPOCHS=100; PR=full
+  PAIRS=77000; EPOCHS=100; CMP=7000; PR=full; TV=1,1.5,2,3,4,5,7; TB=40
 fi
 
 case "$PHASE" in
 E)  # issue 24: benchmarks, in priority order
-  job render64 60 $CAVR bench render --batch $RB --resolution $RR --chunks 1,pallas,pallas-shade --json "$W/render64.json"
-  job step64 60 $CAVR bench step --batch $RB --resolution $RR --parts --json "$W/step64.json"
   CAVR_CACHE=/tmp/cache_e job e-cold 90 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/eval_cold"
   CAVR_CACHE=/tmp/cache_e job e-warm 40 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/eval_warm"
   CAVR_CACHE=/tmp/cache_e job stages 120 $CAVR bench stages --preset $PR --episodes $EB --batch $EB --reps 2 --json "$W/stages.json"
   job render128 40 $CAVR bench render --batch $((RB / 2)) --resolution $((RR * 2)) --chunks 1,pallas-shade --skip-ref --json "$W/render128.json"
+  # session 20: without --skip-ref one of its variants sat in XLA's GPU compile ("Very slow
+  # compile", input_reduce_fusion.4) for the whole 478 s left; so no reference, and a cap
+  job step64 60 timeout 240 $CAVR bench step --batch $RB --resolution $RR --parts --skip-ref --json "$W/step64.json"
   CAVR_CACHE=/tmp/cache_e job sweep13 120 $CAVR bench sweep --preset $PR --param epsilon_d --values $SV --episodes $EP --batch $SB --devices 1 --reps 1 --skip-ref --json "$W/sweep13.json"
   job compile 60 $CAVR bench compile --preset $PR --batch 2 --json "$W/compile.json"
+  job render64 60 $CAVR bench render --batch $RB --resolution $RR --chunks 1,pallas,pallas-shade --json "$W/render64.json"
   ;;
 F)  # issue 24 item 4: the encoder on the hard level's library (resumes from .whl/enc-hard)
   if [ -d .whl/enc-hard ]; then cp -r .whl/enc-hard "$W/enc-hard"; fi
+  BE=""; [ "$TINY" = 1 ] && BE="--tiny"
+  # session 20 (H100): bench-encoder 28 s, enc-hard 188 s (hard test AUC 0.733; its checkpoint
+  # was lost with the archive), so both 77K runs and the comparison fit one call
   job enc-hard 60 $CAVR train-encoder --level hard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-hard"
+  job compare-hard 30 $PY -m train.compare_encoders --encoder .whl/cur/cavr_jax/checkpoints/default \
+    --encoder "$W/enc-hard/encoder" --test-pairs $CMP --json "$W/compare_hard.json"
+  job enc-std 60 $CAVR train-encoder --level standard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-std"
+  job compare-all 30 $PY -m train.compare_encoders --encoder .whl/cur/cavr_jax/checkpoints/default \
+    --encoder "$W/enc-hard/encoder" --encoder "$W/enc-std/encoder" --test-pairs $CMP --json "$W/compare_all.json"
+  job bench-encoder 60 $CAVR bench encoder $BE --reps 3 --json "$W/bench_encoder.json"
   ;;
 B)  # issue 22 item 4: the hard level with the paper preset
   BP=paper; [ "$TINY" = 1 ] && BP=quick
@@ -90,6 +110,21 @@ B)  # issue 22 item 4: the hard level with the paper preset
   job b-mrmir-cavr 60 $CAVR eval --dataset mrmir $H --batch $NB --out "$W/hard_paper_mrmir_cavr"
   job b-mrmir-category 60 $CAVR eval --dataset mrmir $H --batch $NB --agent category --out "$W/hard_paper_mrmir_category"
   job b-ablate 60 $CAVR ablate $H --batch $NB --out "$W/hard_paper_ablate"
+  ;;
+T1)  # issue 24 item 5: the README's roomr tables (standard level), from one code version
+  job t-cavr 60 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/roomr_full_cavr"
+  job t-coverage 60 $CAVR eval --agent coverage --preset $PR --episodes $EP --batch $EB --out "$W/roomr_full_coverage"
+  job t-oracle 60 $CAVR eval --agent oracle --preset $PR --episodes $EP --batch $EB --out "$W/roomr_full_oracle"
+  job t-null 30 $CAVR eval --agent null --episodes $EP --batch $EB --out "$W/roomr_null"
+  job t-category 60 $CAVR sweep --agent category --param label_noise --values 0,0.5 --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/roomr_full_category"
+  job t-hard-oracle 60 $CAVR eval --level hard --agent oracle --preset $PR --episodes $EP --batch $EB --out "$W/roomr_hard_full_oracle"
+  job t-hard-cavr 60 $CAVR eval --level hard --preset $PR --episodes $EP --batch $EB --out "$W/roomr_hard_full_cavr"
+  ;;
+T2)  # issue 24 item 5: mrmir, the epsilon_d sweep and the ablation
+  job t-mrmir 90 $CAVR eval --dataset mrmir --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/mrmir_full_cavr"
+  job t-mrmir-oracle 90 $CAVR eval --dataset mrmir --agent oracle --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/mrmir_full_oracle"
+  job t-epsd 120 $CAVR sweep --param epsilon_d --values $TV --preset $PR --episodes $EP --batch $TB --out "$W/roomr_full_epsd"
+  job t-ablate 120 $CAVR ablate --preset $PR --episodes $((EP / 2)) --batch $((EB / 4)) --out "$W/roomr_full_ablate"
   ;;
 esac
 echo "== done at $(( $(date +%s) - T0 )) s"

@@ -15,6 +15,7 @@ and with the vmapped `mjx.ray` reference in the same run, and reports frames/s a
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 
@@ -105,12 +106,14 @@ def bench_step(batch: int, resolution: int, reps: int, skip_ref: bool,
         renderer = "ref" if name == "ref" else "fast"
         cfg = E.EnvConfig("roomr", CameraConfig(resolution=resolution), renderer=renderer,
                           render_capacity=cap if renderer == "fast" else None, **extra)
+        _progress(f"{name}: {extra or 'the default step'} ...")
         reset, step = E.batched(cfg)
         s = reset(tasks, jnp.ones(batch, jnp.int32))
         if name == "fast":
             default = cfg, s  # the default step, for --parts
         first, med = bench_render.timed(step, (s, acts, pts), reps)
         rec[name] = {"room_steps_per_s": batch / med, "median_s": med, "first_s": first}
+        _progress(f"{name}: {batch / med:,.0f} room-steps/s (compile and first run {first:.1f} s)")
     if "ref" in rec:
         rec["ratio"] = rec["fast"]["room_steps_per_s"] / rec["ref"]["room_steps_per_s"]
     if parts:
@@ -134,7 +137,14 @@ def _step_parts(cfg, state, acts, pts, reps: int) -> dict:
 
     render = jax.jit(jax.vmap(functools.partial(E.observed, cfg)))
     out = {"render_s": bench_render.timed(render, (state,), reps)[1]}
+    _progress(f"parts: render {out['render_s'] * 1e3:.2f} ms")
     for name, kw in (("no_render", {}), ("nav_no_render", {"interactions": False})):
         fn = jax.jit(jax.vmap(functools.partial(E.step, cfg, observe_now=False, **kw)))
         out[f"{name}_s"] = bench_render.timed(fn, (state, acts, pts), reps)[1]
+        _progress(f"parts: {name} {out[f'{name}_s'] * 1e3:.2f} ms")
     return out
+
+
+def _progress(line: str) -> None:
+    """One finished measurement on stderr, at once (a killed run still shows what it timed)."""
+    print(line, file=sys.stderr, flush=True)

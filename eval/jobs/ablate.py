@@ -22,6 +22,7 @@ from eval.scale import sharding
 from eval.jobs import sweep as SW
 from eval.errors import UsageError
 from eval.jobs.files import write_bytes_atomic, write_json_atomic
+from eval.jobs.program_cache import own_program_id
 from eval.jobs.runner import collect_rows, run_batches, write_csv_atomic
 
 EXPLORATION = {"cavr": "closer-aligned-retrace", "coverage": "coverage", "semantic": "semantic"}
@@ -71,7 +72,8 @@ def run(args) -> int:
         prog = SW.packed_sweep_program(acfg, mesh)
         timings[agent] = run_batches(prog, pv, arrays, n, args.batch, args.seed, models,
                                      part_dir, tagged, desc=f"ablate {EXPLORATION[agent]}",
-                                     name=agent, place=sharding.placer(mesh))
+                                     name=agent, place=sharding.placer(mesh),
+                                     program_id=own_program_id(prog, EP.sweep_program, acfg))
     rows, table = [], []
     for agent in rows_of:
         mine = collect_rows(part_dir, name=agent)

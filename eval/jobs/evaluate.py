@@ -23,6 +23,7 @@ from eval import results as R
 from eval.errors import UsageError
 from eval.jobs.datasets import get_dataset
 from eval.jobs.files import write_json_atomic
+from eval.jobs.program_cache import own_program_id
 from eval.jobs.runner import batches_of, claim_run_folder, collect_rows, run_batches, \
     write_csv_atomic
 from eval.scale import multihost, sharding
@@ -87,7 +88,8 @@ def run(args) -> int:
     timing = run_batches(program, params, arrays, n, args.batch, args.seed, models,
                          part_dir, functools.partial(R.episode_rows, arrays),
                          desc=f"eval {args.agent}", place=sharding.placer(mesh),
-                         batch_ids=multihost.host_batches(num_batches, pidx, pcount))
+                         batch_ids=multihost.host_batches(num_batches, pidx, pcount),
+                         program_id=own_program_id(program, EP.episode_program, cfg))
     if not multihost.should_assemble(part_dir, num_batches, pidx, pcount):
         return 0
     all_rows = sorted(collect_rows(part_dir), key=lambda r: r["episode_id"])

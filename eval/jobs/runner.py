@@ -26,6 +26,7 @@ from tqdm import tqdm
 from envs import env as E
 from eval.errors import UsageError
 from eval.jobs.files import remove_stale_temps, write_bytes_atomic, write_json_atomic
+from eval.jobs.program_cache import compile_cached
 
 
 def claim_run_folder(out: str, config: dict) -> None:
@@ -61,10 +62,12 @@ def batches_of(n: int, batch: int) -> list[list[int]]:
 _CACHE_HIT = "/jax/compilation_cache/cache_hits"  # the event JAX records for a cache load
 
 
-def _compile(program, inputs, desc: str):
+def _compile(program, inputs, desc: str, program_id: tuple | None = None):
     """`program.lower(*inputs).compile()`, saying on stderr what it is doing (the first
     compile takes tens of seconds on a CPU) and how long it took, and whether it came from
-    JAX's persistent compilation cache (`eval.cli.main.enable_compile_cache`)."""
+    JAX's persistent compilation cache (`eval.cli.main.enable_compile_cache`). With a
+    `program_id` the lowered program is kept on disk too (`eval.jobs.program_cache`), so a
+    warm run neither traces nor lowers it."""
     cache = bool(jax.config.jax_compilation_cache_dir)
     note = ("slow the first time on this machine with these settings; cached afterwards"
             if cache else "the compilation cache is off: slow every time")
@@ -78,24 +81,29 @@ def _compile(program, inputs, desc: str):
     jax.monitoring.register_event_listener(listen)
     t0 = time.perf_counter()
     try:
-        compiled = program.lower(*inputs).compile()
+        compiled, lowered = compile_cached(program, inputs, program_id)
     finally:
         jax.monitoring.unregister_event_listener(listen)
     how = "loaded from the compilation cache" if hits else "compiled"
+    if lowered == "loaded":
+        how += " (the lowered program from the program cache: not traced)"
     tqdm.write(f"{desc}: {how} in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return compiled
 
 
 def run_batches(program: Callable, params, arrays: dict, n: int, batch: int, seed: int,
                 models, part_dir: str, rows_fn: Callable, desc: str, name: str = "batch",
-                place: Callable | None = None, batch_ids=None) -> dict:
+                place: Callable | None = None, batch_ids=None,
+                program_id: tuple | None = None) -> dict:
     """Runs `program(params, tasks, models, keys)` over dataset rows 0..n-1 in batches.
 
     Every batch has the same shape (the last one is padded with its final row, whose results
     are dropped), so the program compiles once. `rows_fn(rows, out)` turns a batch's outputs
     (numpy, padding removed along the rooms axis, which is the last leading axis) into result
     rows. `place(tree)` puts the inputs on devices (sharding); `batch_ids` limits the run to
-    some batches (a host's share). Returns timing figures.
+    some batches (a host's share). `program_id`, the program factory's name and static
+    arguments, lets the lowered program be kept on disk (`eval.jobs.program_cache`; give it
+    only for the factory's own program, not a sharded wrapper). Returns timing figures.
     """
     os.makedirs(part_dir, exist_ok=True)
     all_batches = batches_of(n, batch)
@@ -114,7 +122,8 @@ def run_batches(program: Callable, params, arrays: dict, n: int, batch: int, see
         inputs = place((params, tasks, models, keys))
         if compiled is None:
             t0 = time.perf_counter()
-            compiled = _compile(program, inputs, desc) if hasattr(program, "lower") else program
+            compiled = (_compile(program, inputs, desc, program_id)
+                        if hasattr(program, "lower") else program)
             compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(*inputs))

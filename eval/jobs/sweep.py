@@ -25,6 +25,7 @@ from eval.jobs import evaluate as EV
 from eval.scale import sharding
 from eval.errors import UsageError
 from eval.jobs.files import write_bytes_atomic, write_json_atomic
+from eval.jobs.program_cache import own_program_id
 from eval.jobs.runner import collect_rows, run_batches, write_csv_atomic
 
 SWEEP_METRICS = R.TABLE_KEYS + ("objects_seen_close", "coverage")
@@ -124,10 +125,12 @@ def run(args) -> int:
         args, "sweep", extra={"param": args.param, "values": values})
     pv = EP.sweep_points(params, args.param, values)
     part_dir = os.path.join(args.out, "partial")
-    timing = run_batches(packed_sweep_program(cfg, mesh), pv, arrays, n,
+    program = packed_sweep_program(cfg, mesh)
+    timing = run_batches(program, pv, arrays, n,
                          args.batch, args.seed, models, part_dir,
                          functools.partial(sweep_rows, arrays, args.param, values),
-                         desc=f"sweep {args.param} x{len(values)}", place=sharding.placer(mesh))
+                         desc=f"sweep {args.param} x{len(values)}", place=sharding.placer(mesh),
+                         program_id=own_program_id(program, EP.sweep_program, cfg))
     rows = sorted(collect_rows(part_dir), key=lambda r: (values.index(r[args.param]),
                                                          r["episode_id"]))
     write_csv_atomic(os.path.join(args.out, "sweep_episodes.csv"), rows,
