@@ -66,6 +66,8 @@ class DiffCloudConfig:
       floor_margin: points with z below this (metres) are ignored; ``-inf`` keeps all.
       probes: rounds of parallel hash probing per frame.
       table_factor: hash table entries per buffer slot (rounded up to a power of two).
+      insert_chunk: masked points of a frame that probe the table at once
+        (`insert_points`' chunk).
     """
 
     capacity: int = 4096
@@ -74,9 +76,10 @@ class DiffCloudConfig:
     floor_margin: float = 0.01
     probes: int = 24
     table_factor: int = 2
+    insert_chunk: int = 256
 
     def __post_init__(self):
-        for name in ("capacity", "feat_dim", "probes", "table_factor"):
+        for name in ("capacity", "feat_dim", "probes", "table_factor", "insert_chunk"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}.")
@@ -175,30 +178,12 @@ def _hash(voxel: Array, table_size: int) -> Array:
     return (h & jnp.uint32(table_size - 1)).astype(jnp.int32)
 
 
-def insert_points(
-    part: Part, xyz: Array, feat: Array, mask: Array, voxel_size: float, probes: int
-) -> Part:
-    """Adds the masked points to a part, one per new voxel, counting what does not fit.
-
-    All points probe the table in parallel. Points of one voxel move through the table together;
-    at an empty entry the lowest-index claimant wins and takes the next free buffer slot (slots
-    of one round go in index order), its same-voxel mates become duplicates, other claimants
-    probe on. So the kept point of each voxel is its first (lowest-index) point.
-
-    Args:
-      part: the part to extend.
-      xyz: (N, 3) float32 candidate points.
-      feat: (N, F) float32 their features.
-      mask: (N,) bool, which candidates to add.
-      voxel_size: voxel edge (static or traced).
-      probes: static number of probing rounds.
-
-    Returns:
-      The updated part.
-    """
-    n, c, t = xyz.shape[0], part.xyz.shape[0], part.table.shape[0]
-    key = voxel_index(xyz.astype(jnp.float32), voxel_size)
-    idx = jnp.arange(n, dtype=jnp.int32)
+def _probe_rounds(table, voxel, count, over, key, pending, probes: int):
+    """`probes` rounds of parallel probing for the M points `key` (M, 3) whose `pending` is
+    set, in their order (the lowest index wins a claim): (pending, slot_of, voxel, table,
+    count, over) after the last round; `slot_of` is each point's new buffer slot or -1."""
+    m, c, t = key.shape[0], voxel.shape[0], table.shape[0]
+    idx = jnp.arange(m, dtype=jnp.int32)
 
     def body(_, st):
         pos, pending, slot_of, voxel, table, count, over = st
@@ -209,15 +194,15 @@ def insert_points(
         # A new voxel (an empty entry ends its probe chain) with the buffer already full.
         full_drop = at_empty & (count >= c)
         claim_mask = at_empty & ~full_drop
-        # Claims go into the table itself, coded below -1 (``idx - n - 1``) so that a scatter-min
+        # Claims go into the table itself, coded below -1 (``idx - m - 1``) so that a scatter-min
         # over the empty (-1) entries keeps the lowest claimant: no table-sized scratch array.
-        table = table.at[jnp.where(claim_mask, pos, t)].min(idx - (n + 1), mode="drop")
-        champ = table[pos] + (n + 1)
+        table = table.at[jnp.where(claim_mask, pos, t)].min(idx - (m + 1), mode="drop")
+        champ = table[pos] + (m + 1)
         winner = claim_mask & (champ == idx)
         slot = count + jnp.cumsum(winner.astype(jnp.int32)) - 1
         fits = winner & (slot < c)
-        champ_fits = fits[jnp.minimum(champ, n - 1)]
-        mate = claim_mask & ~winner & jnp.all(key[jnp.minimum(champ, n - 1)] == key, axis=-1)
+        champ_fits = fits[jnp.minimum(champ, m - 1)]
+        mate = claim_mask & ~winner & jnp.all(key[jnp.minimum(champ, m - 1)] == key, axis=-1)
         dropped = full_drop | (winner & ~fits) | (mate & ~champ_fits)
         # Each claimed entry has one winner: it takes its slot, or stays empty if it did not fit.
         table = table.at[jnp.where(winner, pos, t)].set(jnp.where(fits, slot, -1), mode="drop")
@@ -230,26 +215,75 @@ def insert_points(
         over = over + jnp.sum(dropped, dtype=jnp.int32)
         return pos, pending & ~resolved, slot_of, voxel, table, count, over
 
-    st0 = (
-        _hash(key, t),
-        jnp.asarray(mask, bool),
-        jnp.full((n,), -1, jnp.int32),
-        part.voxel,
-        part.table,
-        part.count,
-        part.overflow,
-    )
+    st0 = (_hash(key, t), pending, jnp.full((m,), -1, jnp.int32), voxel, table, count, over)
     _, pending, slot_of, voxel, table, count, over = jax.lax.fori_loop(0, probes, body, st0)
-    where = jnp.where(slot_of >= 0, slot_of, c)
+    return pending, slot_of, voxel, table, count, over
+
+
+def insert_points(
+    part: Part, xyz: Array, feat: Array, mask: Array, voxel_size: float, probes: int,
+    chunk: int = 256,
+) -> Part:
+    """Adds the masked points to a part, one per new voxel, counting what does not fit.
+
+    The masked points are taken in index order, `chunk` at a time (a frame's changed pixels
+    are few: at most 113 of 4,096 in the first 8 full-preset `roomr` test episodes), and each
+    chunk's points probe the table in parallel. Points of one voxel move through the table
+    together; at an empty entry the lowest-index claimant wins and takes the next free buffer
+    slot (slots of one round go in index order), its same-voxel mates become duplicates, other
+    claimants probe on. So the kept point of each voxel is its first (lowest-index) point. A
+    frame with no masked point costs no probing; one with at most `chunk` gives what probing
+    all N points at once gives, bit for bit; with more, the later chunks' new voxels take
+    their slots after the earlier chunks' (the same points are kept until the buffer is full).
+
+    Args:
+      part: the part to extend.
+      xyz: (N, 3) float32 candidate points.
+      feat: (N, F) float32 their features.
+      mask: (N,) bool, which candidates to add.
+      voxel_size: voxel edge (static or traced).
+      probes: static number of probing rounds.
+      chunk: static number of masked points that probe at once.
+
+    Returns:
+      The updated part.
+    """
+    n, c = xyz.shape[0], part.xyz.shape[0]
+    k = max(1, min(int(chunk), n))
+    xyz = jnp.asarray(xyz, jnp.float32)
+    feat = jnp.asarray(feat, jnp.float32)
+    key_all = voxel_index(xyz, voxel_size)
+    mask = jnp.asarray(mask, bool)
+    rank = jnp.cumsum(mask.astype(jnp.int32)) - 1
+    total = jnp.sum(mask, dtype=jnp.int32)
+
+    def one_chunk(st):
+        lo, pxyz, pfeat, voxel, table, count, over, unresolved = st
+        take = mask & (rank >= lo) & (rank < lo + k)
+        sel = jnp.full((k,), n, jnp.int32).at[jnp.where(take, rank - lo, k)].set(
+            jnp.arange(n, dtype=jnp.int32), mode="drop")
+        got = jnp.minimum(sel, n - 1)
+        pending, slot_of, voxel, table, count, over = _probe_rounds(
+            table, voxel, count, over, key_all[got], sel < n, probes)
+        where = jnp.where(slot_of >= 0, slot_of, c)
+        pxyz = pxyz.at[where].set(xyz[got], mode="drop")
+        pfeat = pfeat.at[where].set(feat[got], mode="drop")
+        unresolved = unresolved + jnp.sum(pending, dtype=jnp.int32)
+        return lo + k, pxyz, pfeat, voxel, table, count, over, unresolved
+
+    st0 = (jnp.zeros((), jnp.int32), part.xyz, part.feat, part.voxel, part.table, part.count,
+           part.overflow, part.probe_overflow)
+    _, pxyz, pfeat, voxel, table, count, over, unresolved = jax.lax.while_loop(
+        lambda st: st[0] < total, one_chunk, st0)
     return Part(
-        xyz=part.xyz.at[where].set(xyz.astype(jnp.float32), mode="drop"),
-        feat=part.feat.at[where].set(feat.astype(jnp.float32), mode="drop"),
+        xyz=pxyz,
+        feat=pfeat,
         valid=jnp.arange(c) < count,
         voxel=voxel,
         table=table,
         count=count,
         overflow=over,
-        probe_overflow=part.probe_overflow + jnp.sum(pending, dtype=jnp.int32),
+        probe_overflow=unresolved,
     )
 
 
@@ -339,6 +373,7 @@ def update_diff_cloud(
             (moved & ok).reshape(-1),
             cfg.voxel_size,
             cfg.probes,
+            cfg.insert_chunk,
         ),
         protruding=insert_points(
             cloud.protruding,
@@ -347,6 +382,7 @@ def update_diff_cloud(
             (protr & ok).reshape(-1),
             cfg.voxel_size,
             cfg.probes,
+            cfg.insert_chunk,
         ),
     )
 

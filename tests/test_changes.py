@@ -184,6 +184,39 @@ def test_insert_dedups_like_sequential_reference(capacity, rng):
     assert (ref.overflow > 0) == (capacity < 4096)
 
 
+_INSERT_CHUNK = jax.jit(insert_points, static_argnums=(4, 5, 6))
+
+
+def test_chunked_insert_equals_probing_all_points_at_once(rng):
+    """Up to `chunk` masked points: every field bit for bit as with all N points probing at
+    once (chunk=N); more: the same voxels and points, only their slots come later; none
+    masked: nothing changes."""
+    cfg = DiffCloudConfig(capacity=2048, feat_dim=3)
+    n = 600
+    at_once = chunked = changes.empty_part(cfg)
+    for frame, share in enumerate((0.05, 0.1, 0.0, 0.08)):  # at most ~60 of 600 masked
+        xyz = _grid_points(rng, n, 5 + 3 * frame)
+        feat = rng.normal(size=(n, 3)).astype(np.float32)
+        mask = rng.random(n) < share
+        at_once = _INSERT_CHUNK(at_once, xyz, feat, mask, cfg.voxel_size, cfg.probes, n)
+        chunked = _INSERT_CHUNK(chunked, xyz, feat, mask, cfg.voxel_size, cfg.probes, 64)
+        assert mask.sum() <= 64
+        for name, a, b in zip(at_once._fields, at_once, chunked):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+    xyz, feat = _grid_points(rng, n, 12), rng.normal(size=(n, 3)).astype(np.float32)
+    mask = rng.random(n) < 0.6
+    a = _INSERT_CHUNK(at_once, xyz, feat, mask, cfg.voxel_size, cfg.probes, n)
+    b = _INSERT_CHUNK(chunked, xyz, feat, mask, cfg.voxel_size, cfg.probes, 64)  # 6 chunks
+    assert as_dict(a).keys() == as_dict(b).keys() and int(a.count) == int(b.count)
+    for k, (x, f) in as_dict(a).items():
+        np.testing.assert_array_equal(as_dict(b)[k][0], x)
+        np.testing.assert_array_equal(as_dict(b)[k][1], f)
+    assert int(b.overflow) == int(a.overflow) == 0 and int(b.probe_overflow) == 0
+    none = _INSERT_CHUNK(b, xyz, feat, np.zeros(n, bool), cfg.voxel_size, cfg.probes, 64)
+    for name, x, y in zip(b._fields, b, none):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
+
+
 def test_probe_overflow_is_counted_never_silent(rng):
     """With one probing round collisions go unresolved: counted, and every candidate is
     either in a stored voxel or counted."""
