@@ -227,7 +227,7 @@ def insert_points(
     """Adds the masked points to a part, one per new voxel, counting what does not fit.
 
     The masked points are taken in index order, `chunk` at a time (a frame's changed pixels
-    are few: at most 113 of 4,096 in the first 8 full-preset `roomr` test episodes), and each
+    are few: at most 113 of 1,024 in the first 8 full-preset `roomr` test episodes), and each
     chunk's points probe the table in parallel. Points of one voxel move through the table
     together; at an empty entry the lowest-index claimant wins and takes the next free buffer
     slot (slots of one round go in index order), its same-voxel mates become duplicates, other
