@@ -222,7 +222,7 @@ def _probe_rounds(table, voxel, count, over, key, pending, probes: int):
 
 def insert_points(
     part: Part, xyz: Array, feat: Array, mask: Array, voxel_size: float, probes: int,
-    chunk: int = 256,
+    chunk: int = DiffCloudConfig.insert_chunk,
 ) -> Part:
     """Adds the masked points to a part, one per new voxel, counting what does not fit.
 
