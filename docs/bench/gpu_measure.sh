@@ -7,7 +7,8 @@
 #   PHASE=E LIMIT=540 bash .whl/gpu26.sh > $OUT/stdout.txt 2>&1
 # Order for the next GPU (issue 24): F first (the shipped encoder decides the final tables), then
 # T1 and T2 with that encoder shipped, then E.
-# Phases: E (benchmarks; render64 last, it was measured in session 20), F (encoder), B (hard
+# Phases: FT (F's two trainings, the pick of the shipped encoder, then T1 in the same call),
+# E (benchmarks; render64 last, it was measured in session 20), F (encoder), B (hard
 # level, paper preset), T1 and T2 (the README's
 # final tables, issue 24 item 5).
 # Runs the snapshot .whl/cur (a copy of the committed tree), writes every job's output under
@@ -111,6 +112,35 @@ B)  # issue 22 item 4: the hard level with the paper preset
   job b-mrmir-category 60 $CAVR eval --dataset mrmir $H --batch $NB --agent category --out "$W/hard_paper_mrmir_category"
   job b-ablate 60 $CAVR ablate $H --batch $NB --out "$W/hard_paper_ablate"
   ;;
+FT)  # issue 24: both 77K encoders, the pick, then T1 with the picked encoder (one call)
+  BE=""; [ "$TINY" = 1 ] && BE="--tiny"
+  job enc-hard 60 $CAVR train-encoder --level hard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-hard"
+  job enc-std 60 $CAVR train-encoder --level standard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-std"
+  job compare-all 30 $PY -m train.compare_encoders --encoder .whl/cur/cavr_jax/checkpoints/default \
+    --encoder "$W/enc-hard/encoder" --encoder "$W/enc-std/encoder" --test-pairs $CMP --json "$W/compare_all.json"
+  # the rule, fixed before any result: the highest mean of the standard and the hard test
+  # AUC; the shipped encoder stays unless a new one is strictly higher
+  PICK=$($PY -c "
+import json, sys
+recs = json.load(open(sys.argv[1]))
+mean = {}
+for r in recs:
+    mean.setdefault(r['encoder'], []).append(r['auc'])
+mean = {k: sum(v) / len(v) for k, v in mean.items()}
+best = max(mean, key=mean.get)
+ship = [k for k in mean if 'checkpoints/default' in k][0]
+print('default' if mean[best] <= mean[ship] else best.rstrip('/').split('/')[-2])
+" "$W/compare_all.json" 2>/dev/null || echo default)
+  echo "== pick: $PICK" | tee "$W/pick.txt"
+  if [ "$PICK" != default ]; then
+    job ship 30 $PY -m train.ship_encoder --run "$W/$PICK" --dest "$W/shipped/encoder" --test-pairs $CMP \
+      --command "cavr train-encoder --level ${PICK#enc-} --pairs $PAIRS --epochs $EPOCHS (GPU)"
+    if [ -f "$W/shipped/encoder/encoder_config.json" ]; then
+      rm -rf .whl/cur/cavr_jax/checkpoints/default && cp -r "$W/shipped/encoder" .whl/cur/cavr_jax/checkpoints/default
+      echo "== shipped $PICK into the snapshot" | tee -a "$W/pick.txt"
+    fi
+  fi
+  ;&
 T1)  # issue 24 item 5: the README's roomr tables (standard level), from one code version
   job t-cavr 60 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/roomr_full_cavr"
   job t-coverage 60 $CAVR eval --agent coverage --preset $PR --episodes $EP --batch $EB --out "$W/roomr_full_coverage"
