@@ -51,7 +51,7 @@ def cosine_matrix(a: jax.Array, b: jax.Array) -> jax.Array:
     nb = jnp.sqrt(jnp.sum(b * b, axis=-1, keepdims=True))
     a = a / jnp.where(na > 0, na, 1.0)
     b = b / jnp.where(nb > 0, nb, 1.0)
-    return jnp.clip(a @ b.T, -1.0, 1.0)
+    return jnp.clip(jnp.matmul(a, b.T, precision="highest"), -1.0, 1.0)
 
 
 def matching_weights(

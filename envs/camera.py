@@ -117,7 +117,8 @@ def ray_directions_world(pose: jax.Array, cfg: CameraConfig) -> tuple[jax.Array,
     """
     pose = jnp.asarray(pose, jnp.float32)
     rot = camera_rotation(pose)
-    dirs = jnp.einsum("hwk,ck->hwc", jnp.asarray(pixel_directions_camera(cfg)), rot)
+    dirs = jnp.einsum("hwk,ck->hwc", jnp.asarray(pixel_directions_camera(cfg)), rot,
+                      precision="highest")
     return dirs, pose[:3]
 
 

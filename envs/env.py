@@ -223,7 +223,7 @@ def _blocked(cfg: EnvConfig, state: State, xy, kin=None) -> jax.Array:
     g = jnp.asarray(st["blockers"])
     size = f["geom_size"][g]
     rot = xmat[g]  # columns: the box's axes in the world
-    half = jnp.einsum("gij,gj->gi", jnp.abs(rot), size)
+    half = jnp.einsum("gij,gj->gi", jnp.abs(rot), size, precision="highest")
     lo, hi = xpos[g] - half, xpos[g] + half
     live = f["geom_rgba"][g, 3] > 0
     lay = st["lay"]
@@ -236,7 +236,7 @@ def _blocked(cfg: EnvConfig, state: State, xy, kin=None) -> jax.Array:
     # upright: the vertical axis projects to (almost) nothing, so the distance to the box's
     # footprint is the excess of |xy - centre| along each axis over its half size
     upright = jnp.max(jnp.abs(rot[:, 2, :]), -1) >= np.cos(np.deg2rad(UPRIGHT_DEG))
-    loc = jnp.einsum("gi,gij->gj", xy - xpos[g, :2], rot[:, :2, :])
+    loc = jnp.einsum("gi,gij->gj", xy - xpos[g, :2], rot[:, :2, :], precision="highest")
     e = jnp.maximum(jnp.abs(loc) - size, 0.0)
     dist2 = jnp.where(upright, jnp.sum(e * e, -1), aabb2)
     return jnp.any(live & band & (dist2 < AGENT_RADIUS ** 2))

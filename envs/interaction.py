@@ -86,7 +86,8 @@ def camera_at(xy) -> jax.Array:
 def in_frame(pose, targets, fovy_deg: float) -> jax.Array:
     """(K,) whether each target point lies inside the square field of view at `pose`."""
     cam = pose[:3]
-    local = (targets - cam) @ camera_rotation(pose)  # camera axes: right, up, backward
+    # camera axes: right, up, backward
+    local = jnp.matmul(targets - cam, camera_rotation(pose), precision="highest")
     half = jnp.tan(jnp.deg2rad(fovy_deg) / 2)
     ahead = -local[:, 2]
     return (ahead > 0) & (jnp.abs(local[:, 0]) <= half * ahead) & (
@@ -110,7 +111,8 @@ def object_boxes(family: str, fields, qpos):
     pos, quat = truth.object_poses(lay, qpos)
     rot = truth.quat_to_mat(quat)
     half = fields["obj_half"]
-    top = pos + jnp.einsum("nij,j->ni", rot, jnp.array([0.0, 0.0, TOP])) * half[:, 2:3]
+    top = pos + jnp.einsum("nij,j->ni", rot, jnp.array([0.0, 0.0, TOP]),
+                           precision="highest") * half[:, 2:3]
     return pos, rot, half, top
 
 
@@ -139,7 +141,7 @@ def seen_slots(family: str, sight, frame):
 
 
 def _box_distance(p, centre, rot, half):
-    local = jnp.einsum("...ji,...j->...i", rot, p - centre)
+    local = jnp.einsum("...ji,...j->...i", rot, p - centre, precision="highest")
     return jnp.linalg.norm(jnp.maximum(jnp.abs(local) - half, 0.0), axis=-1)
 
 
@@ -202,7 +204,9 @@ def hand_position(xpos, xmat, table, pose, half, quat, chunk=None):
     dist = jnp.linalg.norm(offset)
     u = offset / dist
     t, _ = raycast(xpos, xmat, table, cam, u[None], chunk=chunk)
-    radius = jnp.linalg.norm(jnp.abs(truth.quat_to_mat(quat)) @ half)  # half diagonal
+    # the half diagonal
+    radius = jnp.linalg.norm(jnp.matmul(jnp.abs(truth.quat_to_mat(quat)), half,
+                                        precision="highest"))
     d = jnp.clip(jnp.minimum(dist, t[0] - radius - HAND_CLEARANCE), 0.0, dist)
     return cam + d * u
 
@@ -214,7 +218,7 @@ def fall_rest(xpos, xmat, table, start, quat, half, chunk=None):
     keeping its orientation. The physics settle then lets it tip, slide or knock what it lands
     on (RoomR's `DropHeldObjectAhead` runs AI2-THOR's physics at once)."""
     rot = truth.quat_to_mat(quat)
-    ext = jnp.abs(rot) @ half  # world-axis half extents
+    ext = jnp.matmul(jnp.abs(rot), half, precision="highest")  # world-axis half extents
     corners = jnp.array([[0.0, 0.0], [1, 1], [1, -1], [-1, 1], [-1, -1]]) * 0.95 * ext[:2]
     bottom = start[2] - ext[2]
 

@@ -58,7 +58,8 @@ def box_corners(center: jax.Array, rotation: jax.Array, half_extents: jax.Array)
         from bit 1 and along z from bit 2 (0 -> -1, 1 -> +1).
     """
     local = _CORNER_SIGNS * jnp.asarray(half_extents, jnp.float32)  # (8, 3)
-    return jnp.asarray(center, jnp.float32) + local @ jnp.asarray(rotation, jnp.float32).T
+    return jnp.asarray(center, jnp.float32) + jnp.matmul(
+        local, jnp.asarray(rotation, jnp.float32).T, precision="highest")
 
 
 def box_volume(half_extents: jax.Array) -> jax.Array:
@@ -91,9 +92,10 @@ def sampled_iou(
     rot_a = jnp.asarray(rot_a, jnp.float32)
     rot_b = jnp.asarray(rot_b, jnp.float32)
     # Points of a, expressed directly in b's frame: R_b^T (c_a - c_b + R_a p).
-    rel_rot = rot_b.T @ rot_a  # (3, 3) b-from-a
-    rel_pos = rot_b.T @ (jnp.asarray(center_a, jnp.float32) - jnp.asarray(center_b, jnp.float32))
-    pts = rel_pos + (_GRID * half_a) @ rel_rot.T  # (2197, 3)
+    rel_rot = jnp.matmul(rot_b.T, rot_a, precision="highest")  # (3, 3) b-from-a
+    rel_pos = jnp.matmul(rot_b.T, jnp.asarray(center_a, jnp.float32)
+                         - jnp.asarray(center_b, jnp.float32), precision="highest")
+    pts = rel_pos + jnp.matmul(_GRID * half_a, rel_rot.T, precision="highest")  # (2197, 3)
     inside = jnp.all((pts > -half_b - FACE_TOL) & (pts <= half_b + FACE_TOL), axis=-1)
     vol_a = box_volume(half_a)
     vol_b = box_volume(half_b)
@@ -148,7 +150,8 @@ def rotation_difference_roomr(rot_goal: jax.Array, rot_cur: jax.Array) -> jax.Ar
     Returns:
         () rotation difference, >= 0.
     """
-    rel = jnp.asarray(rot_goal, jnp.float32) @ jnp.asarray(rot_cur, jnp.float32).T
+    rel = jnp.matmul(jnp.asarray(rot_goal, jnp.float32), jnp.asarray(rot_cur, jnp.float32).T,
+                     precision="highest")
     return _ROTVEC_TO_ROOMR * jnp.sum(jnp.abs(rotation_vector(rel)))
 
 

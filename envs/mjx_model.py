@@ -52,7 +52,8 @@ def mjx_kinematics(mx: mjx.Model, fields: dict, qpos: jax.Array):
     """`mjx.kinematics` of one episode: (geom_xpos (G, 3), geom_xmat (G, 3, 3), xpos)."""
     m = with_fields(mx, fields)
     d = mjx.make_data(m).replace(qpos=qpos)
-    d = mjx.kinematics(m, d)
+    with jax.default_matmul_precision("highest"):  # f32 dots, not a GPU's TF32
+        d = mjx.kinematics(m, d)
     return d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.xpos
 
 
@@ -117,7 +118,8 @@ def kinematics(mx: mjx.Model, fields: dict, qpos: jax.Array):
     lay = _joint_layout(mx)
     if lay is None:
         return mjx_kinematics(mx, fields, qpos)
-    return _flat_kinematics(mx, fields, qpos, lay)
+    with jax.default_matmul_precision("highest"):  # mjx math's dots: f32, not a GPU's TF32
+        return _flat_kinematics(mx, fields, qpos, lay)
 
 
 @functools.lru_cache(maxsize=None)

@@ -64,7 +64,8 @@ def settle(family: str, mx: mjx.Model, fields: dict, qpos: jax.Array, obj_active
     d0 = per_room(mjx.make_data(m).replace(qpos=qpos), qpos)
 
     def body(d, _):
-        d = mjx.step(m, d)
+        with jax.default_matmul_precision("highest"):  # MJX's dots: f32, not TF32, on a GPU
+            d = mjx.step(m, d)
         d = d.replace(qpos=jnp.where(hq, qpos, d.qpos), qvel=jnp.where(hv, 0.0, d.qvel))
         return d, None
 

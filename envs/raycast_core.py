@@ -144,8 +144,9 @@ def candidate_groups(geom_xpos, geom_xmat, table, origin, basis):
         if typ == SPHERE:  # spheres need no rotation: world frame
             o_g, a_g = o_world[ids], jnp.broadcast_to(basis, (n, 3, 3))
         else:
-            o_g = jnp.einsum("kcl,kc->kl", r, o_world[ids])  # world->local, once per frame
-            a_g = jnp.einsum("bc,kcl->kbl", basis, r)
+            # world->local, once per frame
+            o_g = jnp.einsum("kcl,kc->kl", r, o_world[ids], precision="highest")
+            a_g = jnp.einsum("bc,kcl->kbl", basis, r, precision="highest")
         groups.append({"type": typ, "ids": ids, "o": o_g, "a": a_g, "s": table.size[ids],
                        "vis": visible[ids], "first": total, "n": n})
         total += n

@@ -137,8 +137,8 @@ def candidate_params(groups, geom_xpos, origin, basis, extra=None):
     then the rows of ``extra(group)`` ((n, k) per group) if given; both axes padded to a
     power of two (Triton block shapes)."""
     pos = jnp.asarray(geom_xpos, jnp.float32)
-    rel = lambda g: (pos[g["ids"]] - jnp.asarray(origin, jnp.float32)) @ jnp.asarray(
-        basis, jnp.float32).T  # centres in the camera frame (right, up, forward)
+    rel = lambda g: jnp.matmul(pos[g["ids"]] - jnp.asarray(origin, jnp.float32), jnp.asarray(
+        basis, jnp.float32).T, precision="highest")  # centres in the camera frame (right, up, fwd)
     params = jnp.concatenate([
         jnp.concatenate([g["o"], g["a"].reshape(-1, 9), g["s"],
                          g["vis"].astype(jnp.float32)[:, None], rel(g),

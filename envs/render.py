@@ -234,10 +234,10 @@ def render(geom_xpos, geom_xmat, table: GeomTable, pose, cfg: CameraConfig, kern
     pos = jnp.asarray(geom_xpos, jnp.float32)[g]
     rot = jnp.asarray(geom_xmat, jnp.float32).reshape(-1, 3, 3)[g]
     point = origin + jnp.where(hit, t, 0.0)[:, None] * dirs
-    q = jnp.einsum("pcl,pc->pl", rot, point - pos)
+    q = jnp.einsum("pcl,pc->pl", rot, point - pos, precision="highest")
     size = table.size[g]
     n_local, in_face = S.surface(q, size, jnp.asarray(table.types)[g])
-    normal = jnp.einsum("pcl,pl->pc", rot, n_local)
+    normal = jnp.einsum("pcl,pl->pc", rot, n_local, precision="highest")
     normal = S.face_camera(normal, dirs)
     shade = S.lambert(normal)
     colour = table.rgba[g, :3] * (S.texture(q, in_face, table.texture[g]) * shade)[:, None]

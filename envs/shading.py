@@ -71,8 +71,8 @@ def lambert(normal):
     """Shade (P,) of world normals (P, 3): ambient plus the key and fill lights."""
     return (
         AMBIENT
-        + KEY * jnp.maximum(normal @ jnp.asarray(L_KEY), 0.0)
-        + FILL * jnp.maximum(normal @ jnp.asarray(L_FILL), 0.0)
+        + KEY * jnp.maximum(jnp.matmul(normal, jnp.asarray(L_KEY), precision="highest"), 0.0)
+        + FILL * jnp.maximum(jnp.matmul(normal, jnp.asarray(L_FILL), precision="highest"), 0.0)
     )
 
 

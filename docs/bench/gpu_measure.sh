@@ -5,8 +5,9 @@
 # .whl/gpu26.sh and the committed tree to .whl/cur (with its commit in .whl/cur/COMMIT); then, on
 # the device, in the repo root:
 #   PHASE=E LIMIT=540 bash .whl/gpu26.sh > $OUT/stdout.txt 2>&1
-# Order for the next GPU (issue 24): F first (the shipped encoder decides the final tables), then
-# T1 and T2 with that encoder shipped, then E.
+# Session 22 ran FT and T1 (tables in docs/results/wave_h200) and T2's t-mrmir, all before the
+# float32 products. Order for the next GPU (issue 24): T1 (compare each episodes.csv row by row
+# with docs/results/wave_h200: what the float32 products moved on the GPU), T2, E, then B.
 # Phases: FT (F's two trainings, the pick of the shipped encoder, then T1 in the same call),
 # E (benchmarks; render64 last, it was measured in session 20), F (encoder), B (hard
 # level, paper preset), T1 and T2 (the README's
@@ -134,7 +135,7 @@ print('default' if mean[best] <= mean[ship] else best.rstrip('/').split('/')[-2]
   echo "== pick: $PICK" | tee "$W/pick.txt"
   if [ "$PICK" != default ]; then
     job ship 30 $PY -m train.ship_encoder --run "$W/$PICK" --dest "$W/shipped/encoder" --test-pairs $CMP \
-      --command "cavr train-encoder --level ${PICK#enc-} --pairs $PAIRS --epochs $EPOCHS (GPU)"
+      --command "cavr train-encoder --level $( [ "$PICK" = enc-std ] && echo standard || echo hard) --pairs $PAIRS --epochs $EPOCHS (GPU)"
     if [ -f "$W/shipped/encoder/encoder_config.json" ]; then
       rm -rf .whl/cur/cavr_jax/checkpoints/default && cp -r "$W/shipped/encoder" .whl/cur/cavr_jax/checkpoints/default
       echo "== shipped $PICK into the snapshot" | tee -a "$W/pick.txt"
