@@ -150,12 +150,15 @@ T1)  # issue 24 item 5: the README's roomr tables (standard level), from one cod
   job t-category 60 $CAVR sweep --agent category --param label_noise --values 0,0.5 --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/roomr_full_category"
   job t-hard-oracle 60 $CAVR eval --level hard --agent oracle --preset $PR --episodes $EP --batch $EB --out "$W/roomr_hard_full_oracle"
   job t-hard-cavr 60 $CAVR eval --level hard --preset $PR --episodes $EP --batch $EB --out "$W/roomr_hard_full_cavr"
+  # what moved since session 22's tables (made before the float32 products), row by row
+  job t-compare 5 $PY -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
   ;;
 T2)  # issue 24 item 5: mrmir, the epsilon_d sweep and the ablation
   job t-mrmir 90 $CAVR eval --dataset mrmir --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/mrmir_full_cavr"
   job t-mrmir-oracle 90 $CAVR eval --dataset mrmir --agent oracle --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/mrmir_full_oracle"
   job t-epsd 120 $CAVR sweep --param epsilon_d --values $TV --preset $PR --episodes $EP --batch $TB --out "$W/roomr_full_epsd"
   job t-ablate 120 $CAVR ablate --preset $PR --episodes $((EP / 2)) --batch $((EB / 4)) --out "$W/roomr_full_ablate"
+  job t2-compare 5 $PY -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
   ;;
 esac
 echo "== done at $(( $(date +%s) - T0 )) s"
