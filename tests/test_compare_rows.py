@@ -21,3 +21,5 @@ def test_compare_counts_identical_gained_and_lost_rows(tmp_path, capsys):
     assert main([str(tmp_path / "new"), str(tmp_path / "old")]) == 0
     assert capsys.readouterr().out == line + "\n"
     assert main([str(tmp_path / "new")]) == 2
+    assert main([str(tmp_path / "missing"), str(tmp_path / "old")]) == 2
+    assert "missing is not a folder" in capsys.readouterr().err

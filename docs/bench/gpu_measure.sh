@@ -68,10 +68,10 @@ job() {
 }
 
 if [ "$TINY" = 1 ]; then
-  RB=8; RR=32; EP=4; EB=4; SB=2; SV=0.5,1; NB=2; PAIRS=200; EPOCHS=1; CMP=40; PR=quick; TV=1,2; TB=4
+  RB=8; RR=32; EP=4; EB=4; SB=2; SV=0.5,1; NB=2; PAIRS=200; EPOCHS=1; CMP=40; PR=quick; TV=1,2; TB=4; DG=4
 else
   RB=2048; RR=64; EP=1000; EB=500; SB=50; SV=0.5,0.75,1,1.25,1.5,1.75,2,2.25,2.5,2.75,3,3.5,4
-  PAIRS=77000; EPOCHS=100; CMP=7000; PR=full; TV=1,1.5,2,3,4,5,7; TB=40
+  PAIRS=77000; EPOCHS=100; CMP=7000; PR=full; TV=1,1.5,2,3,4,5,7; TB=40; DG=200
 fi
 
 case "$PHASE" in
@@ -152,6 +152,10 @@ T1)  # issue 24 item 5: the README's roomr tables (standard level), from one cod
   job t-hard-cavr 60 $CAVR eval --level hard --preset $PR --episodes $EP --batch $EB --out "$W/roomr_hard_full_cavr"
   # what moved since session 22's tables (made before the float32 products), row by row
   job t-compare 5 $PY -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
+  # the GPU-CPU gap (RESULTS, "GPU against CPU"): the first 200 with the CPU's frame kernel,
+  # row by row against the CPU's own run of them
+  job d-scan200 40 $CAVR eval --preset $PR --episodes $DG --batch $DG --set render_kernel=scan --out "$W/diag/standard_cpu200"
+  job d-compare 5 $PY -m eval.bench.compare_rows "$W/diag" .whl/cur/docs/results/wave_cpu_checks
   ;;
 T2)  # issue 24 item 5: mrmir, the epsilon_d sweep and the ablation
   job t-mrmir 90 $CAVR eval --dataset mrmir --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/mrmir_full_cavr"

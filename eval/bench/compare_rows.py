@@ -47,6 +47,11 @@ def main(argv) -> int:
         print("usage: python -m eval.bench.compare_rows NEW_ROOT OLD_ROOT", file=sys.stderr)
         return 2
     new_root, old_root = map(pathlib.Path, argv)
+    for root in (new_root, old_root):
+        if not root.is_dir():
+            print(f"compare_rows: {root} is not a folder; give two folders of run folders.",
+                  file=sys.stderr)
+            return 2
     for d in sorted(p for p in new_root.iterdir() if p.is_dir()):
         line = compare(d, old_root / d.name)
         if line:
