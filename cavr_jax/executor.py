@@ -234,7 +234,8 @@ def in_view(depth, pose, target, tolerance, intr: Intrinsics):
     """() bool: `target` projects into the frame and the depth of the four pixels around its
     projection is at least its distance minus `tolerance` (nothing much nearer hides it)."""
     cam = pose[:3]
-    local = jnp.matmul(target - cam, camera_rotation(pose), precision="highest")  # right, up, backward
+    # camera axes: right, up, backward
+    local = jnp.matmul(target - cam, camera_rotation(pose), precision="highest")
     ahead = -local[2]
     f = intr.focal_px
     safe = jnp.maximum(ahead, 1e-6)

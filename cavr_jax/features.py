@@ -202,10 +202,9 @@ def hsv_histogram(cfg: FeatureConfig, rgb: Array, params: Any = None) -> Array:
     )
     achromatic = (1.0 - chroma)[..., None] * _soft_linear(v, cfg.value_bins)
     per_pixel = jnp.concatenate([chromatic, achromatic], axis=-1)
-    # the patch sum as two 1-D box sums (rows, then columns): 2p adds a pixel instead of p^2;
-    # on the 2-core CPU the 5x5 sum was 87% of the extractor's time; the extractor is now 5.4x
-    # faster
-    # (the sums differ from one 2-D window's by float rounding, about 1e-7)
+    # the patch sum as two 1-D box sums (rows, then columns): 2p adds a pixel instead of p^2.
+    # On the 2-core CPU the 5x5 sum was 87% of the extractor's time; the extractor is now 5.4x
+    # faster. The sums differ from one 2-D window's by float rounding, about 1e-7.
     p = cfg.patch
     pooled = lax.reduce_window(per_pixel, 0.0, lax.add, (p, 1, 1), (1, 1, 1), "SAME")
     pooled = lax.reduce_window(pooled, 0.0, lax.add, (1, p, 1), (1, 1, 1), "SAME")

@@ -118,7 +118,8 @@ def egocentric_to_geocentric(points_cam: Array, pose: Array) -> Array:
       (..., 3) world points ``cam_pos + R @ p``.
     """
     rot = camera_rotation(pose.astype(jnp.float32))
-    return jnp.einsum("ij,...j->...i", rot, points_cam, precision="highest") + pose[:3].astype(jnp.float32)
+    world = jnp.einsum("ij,...j->...i", rot, points_cam, precision="highest")
+    return world + pose[:3].astype(jnp.float32)
 
 
 def depth_to_world(depth: Array, pose: Array, intr: Intrinsics) -> Array:

@@ -1,11 +1,11 @@
 """Matrix products in the simulator and the agent are float32 on every device.
 
 JAX's default precision for a float32 `dot_general` is the device's fastest: TF32 (10 mantissa
-bits) on an H100 or H200, float32 on the CPU. Geometry at TF32 moves a point 5 m away by
-about 2.5 mm, differently from each pose, which the change detection sees. So every product
-of the simulator (camera rays, the ray caster, shading, interaction, the metrics, MJX's
-kinematics and physics) and of the agent's geometry and matching asks for HIGHEST; only the
-learned networks (flax layers of `cavr_jax/pointnet2.py`, `visual_encoder.py`,
+bits) on an H100 or H200, float32 on the CPU; geometry at TF32 moves a point 5 m away by
+about 2.5 mm. So that the simulator and the metrics are the same arithmetic on every device,
+every product of the simulator (camera rays, the ray caster, shading, interaction, the
+metrics, MJX's kinematics and physics) and of the agent's geometry and matching asks for
+HIGHEST; only the learned networks (flax layers of `cavr_jax/pointnet2.py`, `visual_encoder.py`,
 `semantic.py`) keep the default, as they were trained, and MJX keeps the products it sets
 itself (HIGH in its convex collisions). Checked on the lowered episode program, whose ops
 carry their source locations.

@@ -8,10 +8,10 @@
 # Session 22 ran FT and T1 (tables in docs/results/wave_h200) and T2's t-mrmir, all before the
 # float32 products. Order for the next GPU (issue 24): T1 (compare each episodes.csv row by row
 # with docs/results/wave_h200: what the float32 products moved on the GPU), T2, E, then B.
-# Phases: FT (F's two trainings, the pick of the shipped encoder, then T1 in the same call),
-# E (benchmarks; render64 last, it was measured in session 20), F (encoder), B (hard
-# level, paper preset), T1 and T2 (the README's
-# final tables, issue 24 item 5).
+# Phases: FT (both levels' 77K encoders, the pick of the shipped one, then T1 in the same call;
+# it replaced session 20's phase F, whose bench-encoder figures are in PERFORMANCE.md),
+# E (benchmarks; render64 last, it was measured in session 20), B (hard level, paper
+# preset), T1 and T2 (the README's final tables, issue 24 item 5).
 # Runs the snapshot .whl/cur (a copy of the committed tree), writes every job's output under
 # /tmp/work and, after each job, packs it into $OUT/results.tgz (so a killed call returns what
 # finished).  SKIP="name ..." skips jobs.  TINY=1 runs every job at tiny sizes (CPU check).
@@ -87,19 +87,6 @@ E)  # issue 24: benchmarks, in priority order
   job compile 60 $CAVR bench compile --preset $PR --batch 2 --json "$W/compile.json"
   job render64 60 $CAVR bench render --batch $RB --resolution $RR --chunks 1,pallas,pallas-shade --json "$W/render64.json"
   ;;
-F)  # issue 24 item 4: the encoder on the hard level's library (resumes from .whl/enc-hard)
-  if [ -d .whl/enc-hard ]; then cp -r .whl/enc-hard "$W/enc-hard"; fi
-  BE=""; [ "$TINY" = 1 ] && BE="--tiny"
-  # session 20 (H100): bench-encoder 28 s, enc-hard 188 s (hard test AUC 0.733; its checkpoint
-  # was lost with the archive), so both 77K runs and the comparison fit one call
-  job enc-hard 60 $CAVR train-encoder --level hard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-hard"
-  job compare-hard 30 $PY -m train.compare_encoders --encoder .whl/cur/cavr_jax/checkpoints/default \
-    --encoder "$W/enc-hard/encoder" --test-pairs $CMP --json "$W/compare_hard.json"
-  job enc-std 60 $CAVR train-encoder --level standard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-std"
-  job compare-all 30 $PY -m train.compare_encoders --encoder .whl/cur/cavr_jax/checkpoints/default \
-    --encoder "$W/enc-hard/encoder" --encoder "$W/enc-std/encoder" --test-pairs $CMP --json "$W/compare_all.json"
-  job bench-encoder 60 $CAVR bench encoder $BE --reps 3 --json "$W/bench_encoder.json"
-  ;;
 B)  # issue 22 item 4: the hard level with the paper preset
   BP=paper; [ "$TINY" = 1 ] && BP=quick
   H="--level hard --preset $BP --episodes $NB"
@@ -114,7 +101,6 @@ B)  # issue 22 item 4: the hard level with the paper preset
   job b-ablate 60 $CAVR ablate $H --batch $NB --out "$W/hard_paper_ablate"
   ;;
 FT)  # issue 24: both 77K encoders, the pick, then T1 with the picked encoder (one call)
-  BE=""; [ "$TINY" = 1 ] && BE="--tiny"
   job enc-hard 60 $CAVR train-encoder --level hard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-hard"
   job enc-std 60 $CAVR train-encoder --level standard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-std"
   job compare-all 30 $PY -m train.compare_encoders --encoder .whl/cur/cavr_jax/checkpoints/default \
