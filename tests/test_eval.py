@@ -72,6 +72,16 @@ def test_resume_and_config_mismatch(tmp_path):
     assert [int(x["episode_id"]) for x in rows] == list(range(12))
     assert bad.returncode == 2 and "different config" in bad.stderr
     assert (out / "episodes.csv").read_text() == first  # nothing overwritten
+    # the config names the episodes' file by its SHA-256 (the dataset's manifest), so a run
+    # resumed on a regenerated, different dataset is refused rather than mixed
+    from eval.jobs.datasets import get_dataset
+
+    config = json.loads((out / "config.json").read_text())
+    _, manifest = get_dataset("roomr", "test", 12, 0)
+    assert config["dataset_sha256"] == manifest["npz_sha256"] and len(manifest["npz_sha256"]) == 64
+    (out / "config.json").write_text(json.dumps(dict(config, dataset_sha256="0" * 64)))
+    again = cli_many(args)[0]
+    assert again.returncode == 2 and "different config" in again.stderr
 
 
 def test_bad_input(tmp_path):

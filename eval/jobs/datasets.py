@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 from tqdm import tqdm
@@ -10,11 +11,14 @@ from envs import dataset as ds
 from eval.jobs.files import cache_dir, temp_name, write_bytes_atomic
 
 
-def write_dataset(out_dir: str, arrays: dict, manifest: dict) -> None:
-    """Writes a dataset folder (`envs.dataset.dataset_files`), each file atomically."""
+def write_dataset(out_dir: str, arrays: dict, manifest: dict) -> dict:
+    """Writes a dataset folder (`envs.dataset.dataset_files`), each file atomically; returns
+    the manifest as written (with the npz's SHA-256)."""
     os.makedirs(out_dir, exist_ok=True)
-    for name, payload in ds.dataset_files(arrays, manifest):
+    files = ds.dataset_files(arrays, manifest)
+    for name, payload in files:
         write_bytes_atomic(os.path.join(out_dir, name), payload)
+    return json.loads(dict(files)["manifest.json"])
 
 
 def check_writable(folder: str) -> None:
@@ -59,7 +63,7 @@ def get_dataset(family, split, episodes, seed, data=None, level="standard"):
             pass  # stale or damaged cache entry: regenerate it
     arrays, manifest = generate_with_progress(family, split, n, seed, level=level)
     try:
-        write_dataset(folder, arrays, manifest)
-    except OSError:
-        pass  # a read-only cache is not an error
+        manifest = write_dataset(folder, arrays, manifest)
+    except OSError:  # a read-only cache is not an error
+        manifest = json.loads(dict(ds.dataset_files(arrays, manifest))["manifest.json"])
     return arrays, manifest

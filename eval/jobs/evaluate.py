@@ -57,7 +57,8 @@ def prepare(args, command: str, extra: dict | None = None):
     config = {"command": command, "dataset": args.dataset, "level": args.level,
               "split": args.split,
               "episodes": args.episodes, "seed": args.seed, "agent": args.agent,
-              "data": args.data, "batch": args.batch, "encoder": args.encoder,
+              "data": args.data, "dataset_sha256": manifest["npz_sha256"],
+              "batch": args.batch, "encoder": args.encoder,
               **_model_paths(args, cfg),
               "params": params_over, "episode_config": dataclasses.asdict(cfg),
               **(extra or {})}
