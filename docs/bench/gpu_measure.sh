@@ -6,12 +6,15 @@
 # the device, in the repo root:
 #   PHASE=T LIMIT=560 bash .whl/gpu26.sh > $OUT/stdout.txt 2>&1
 # Session 22 ran FT and T1 (tables in docs/results/wave_h200) and T2's t-mrmir, all before the
-# float32 products. Order for the next GPU (issue 24): T1 (compare each episodes.csv row by row
-# with docs/results/wave_h200: what the float32 products moved on the GPU), T2, E, then B.
-# Phases: FT (both levels' 77K encoders, the pick of the shipped one, then T1 in the same call;
-# it replaced session 20's phase F, whose bench-encoder figures are in PERFORMANCE.md),
-# E (benchmarks; render64 last, it was measured in session 20), B (hard level, paper
-# preset), T1 and T2 (the README's final tables, issue 24 item 5).
+# float32 products. Order for the next GPU (issue 24): T (every table, compared row by row
+# with docs/results/wave_h200: what the float32 products moved on the GPU), E, then B (NB=1000).
+# Phases: T (T1 and T2 side by side: PAR jobs at a time compile on the host while
+# $CAVR_DEVICE_LOCK lets one at a time run on the GPU, eval.jobs.runner.take_device_turn),
+# FT (both levels' 77K encoders, the pick of the shipped one, then T1 in the same call),
+# E (benchmarks, one at a time; render64 last, it was measured in session 20), B (hard level,
+# paper preset: the timing alone, then its tables as in T), T1 and T2 (the tables one at a time).
+# Datasets in .whl/cache (generated beforehand with the same code: `get_dataset` into
+# CAVR_CACHE=.whl/cache) are copied into the caches, so the device spends no time generating.
 # Runs the snapshot .whl/cur (a copy of the committed tree), writes every job's output under
 # /tmp/work and, after each job, packs it into $OUT/results.tgz (so a killed call returns what
 # finished).  SKIP="name ..." skips jobs.  TINY=1 runs every job at tiny sizes (CPU check).
@@ -56,7 +59,7 @@ pack() {
   # without the encoder's pair cache (pairs.npz, ~0.5 GB at 77K pairs): a file over 16 MiB
   # does not come back, and in session 20 the whole phase F archive was lost that way
   # (under a lock: jobs of phase T run side by side)
-  flock "$W/.pack.lock" sh -c "tar -czf '$OUT/results.tgz.tmp' --exclude='*.npz' --exclude=.pack.lock \
+  flock "$W/.pack.lock" sh -c "tar -czf '$OUT/results.tgz.tmp' --exclude='*.npz' --exclude=.pack.lock --exclude=.gpu.lock \
     -C '$W' . 2>/dev/null && mv '$OUT/results.tgz.tmp' '$OUT/results.tgz'"
   ls -l "$OUT/results.tgz" 2>/dev/null | awk '{print "   results.tgz:", $5, "bytes"}'
 }
@@ -87,11 +90,20 @@ job() {
   pack
 }
 
+# batches that fit the card (eval/memory.py's estimate against 80% of XLA's 75%): mrmir's full
+# preset needs about 273 MiB a room and the paper preset about 285 MiB, so an 80 GB H100 holds
+# 125 and 160 of them, an H200 250 and 250
+GPU_MIB=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits 2>/dev/null | head -1)
+BIG=0; [ "${GPU_MIB:-0}" -gt 100000 ] 2>/dev/null && BIG=1
 if [ "$TINY" = 1 ]; then
   RB=8; RR=32; EP=4; EB=4; SB=2; SV=0.5,1; NB=2; PAIRS=200; EPOCHS=1; CMP=40; PR=quick; TV=1,2; TB=4; DG=4
 else
   RB=2048; RR=64; EP=1000; EB=500; SB=50; SV=0.5,0.75,1,1.25,1.5,1.75,2,2.25,2.5,2.75,3,3.5,4
   PAIRS=77000; EPOCHS=100; CMP=7000; PR=full; TV=1,1.5,2,3,4,5,7; TB=40; DG=200
+fi
+MB=$((EB / 2)); BB=$NB
+if [ "$TINY" != 1 ]; then
+  if [ "$BIG" = 1 ]; then BB=$(( NB < 250 ? NB : 250 )); else MB=$((EB / 4)); BB=$(( NB < 160 ? NB : 160 )); fi
 fi
 
 case "$PHASE" in
@@ -110,15 +122,18 @@ E)  # issue 24: benchmarks, in priority order
 B)  # issue 22 item 4: the hard level with the paper preset
   BP=paper; [ "$TINY" = 1 ] && BP=quick
   H="--level hard --preset $BP --episodes $NB"
-  job b-bench 60 $CAVR bench episode --level hard --preset $BP --episodes $NB --batch $NB --devices 1 --reps 1 --json "$W/bench_paper.json"
-  job b-cavr 60 $CAVR eval $H --batch $NB --out "$W/hard_paper_cavr"
-  job b-oracle 60 $CAVR eval $H --batch $NB --agent oracle --out "$W/hard_paper_oracle"
-  job b-coverage 60 $CAVR eval $H --batch $NB --agent coverage --out "$W/hard_paper_coverage"
-  job b-category 60 $CAVR sweep $H --batch $((NB / 2)) --agent category --param label_noise --values 0,0.5 --out "$W/hard_paper_category"
-  job b-epsd 60 $CAVR sweep $H --batch $(( (NB + 6) / 7 )) --param epsilon_d --values 1,2,3,4,5,6,7 --out "$W/hard_paper_epsd"
-  job b-mrmir-cavr 60 $CAVR eval --dataset mrmir $H --batch $NB --out "$W/hard_paper_mrmir_cavr"
-  job b-mrmir-category 60 $CAVR eval --dataset mrmir $H --batch $NB --agent category --out "$W/hard_paper_mrmir_category"
-  job b-ablate 60 $CAVR ablate $H --batch $NB --out "$W/hard_paper_ablate"
+  job b-bench 60 $CAVR bench episode --level hard --preset $BP --episodes $NB --batch $BB --devices 1 --reps 1 --json "$W/bench_paper.json"
+  # the timing alone; then the tables side by side (compiling), one at a time on the GPU
+  export CAVR_DEVICE_LOCK=$W/.gpu.lock
+  bjob b-cavr 60 $CAVR eval $H --batch $BB --out "$W/hard_paper_cavr"
+  bjob b-oracle 60 $CAVR eval $H --batch $BB --agent oracle --out "$W/hard_paper_oracle"
+  bjob b-coverage 60 $CAVR eval $H --batch $BB --agent coverage --out "$W/hard_paper_coverage"
+  bjob b-category 60 $CAVR sweep $H --batch $((BB / 2)) --agent category --param label_noise --values 0,0.5 --out "$W/hard_paper_category"
+  bjob b-epsd 60 $CAVR sweep $H --batch $(( (BB + 6) / 7 )) --param epsilon_d --values 1,2,3,4,5,6,7 --out "$W/hard_paper_epsd"
+  bjob b-mrmir-cavr 60 $CAVR eval --dataset mrmir $H --batch $BB --out "$W/hard_paper_mrmir_cavr"
+  bjob b-mrmir-category 60 $CAVR eval --dataset mrmir $H --batch $BB --agent category --out "$W/hard_paper_mrmir_category"
+  bjob b-ablate 60 $CAVR ablate $H --batch $((BB / 2)) --out "$W/hard_paper_ablate"
+  wait
   ;;
 FT)  # issue 24: both 77K encoders, the pick, then T1 with the picked encoder (one call)
   job enc-hard 60 $CAVR train-encoder --level hard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-hard"
@@ -164,14 +179,15 @@ T1)  # issue 24 item 5: the README's roomr tables (standard level), from one cod
   job d-compare 5 $PY -m eval.bench.compare_rows "$W/diag" .whl/cur/docs/results/wave_cpu_checks
   ;;
 T2)  # issue 24 item 5: mrmir, the epsilon_d sweep and the ablation
-  job t-mrmir 90 $CAVR eval --dataset mrmir --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/mrmir_full_cavr"
-  job t-mrmir-oracle 90 $CAVR eval --dataset mrmir --agent oracle --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/mrmir_full_oracle"
+  job t-mrmir 90 $CAVR eval --dataset mrmir --preset $PR --episodes $((EP / 2)) --batch $MB --out "$W/mrmir_full_cavr"
+  job t-mrmir-oracle 90 $CAVR eval --dataset mrmir --agent oracle --preset $PR --episodes $((EP / 2)) --batch $MB --out "$W/mrmir_full_oracle"
   job t-epsd 120 $CAVR sweep --param epsilon_d --values $TV --preset $PR --episodes $EP --batch $TB --out "$W/roomr_full_epsd"
   job t-ablate 120 $CAVR ablate --preset $PR --episodes $((EP / 2)) --batch $((EB / 4)) --out "$W/roomr_full_ablate"
   job t2-compare 5 $PY -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
   ;;
 T)  # issue 24 item 5: T1 and T2 side by side (PAR jobs at a time), then the comparisons
   GN=50; [ "$TINY" = 1 ] && GN=4
+  export CAVR_DEVICE_LOCK=$W/.gpu.lock  # compile side by side, run one at a time on the GPU
   bjob gencheck 20 env CAVR_CACHE=/tmp/gencheck $PY -c "
 import json, os, sys
 from eval.jobs.datasets import get_dataset
@@ -191,8 +207,8 @@ print('gencheck:', name, 'generated here', here['npz_sha256'][:16], 'carried', t
   bjob t-oracle 60 $CAVR eval --agent oracle --preset $PR --episodes $EP --batch $EB --out "$W/roomr_full_oracle"
   bjob t-hard-cavr 60 $CAVR eval --level hard --preset $PR --episodes $EP --batch $EB --out "$W/roomr_hard_full_cavr"
   bjob t-hard-oracle 60 $CAVR eval --level hard --agent oracle --preset $PR --episodes $EP --batch $EB --out "$W/roomr_hard_full_oracle"
-  bjob t-mrmir 90 $CAVR eval --dataset mrmir --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/mrmir_full_cavr"
-  bjob t-mrmir-oracle 90 $CAVR eval --dataset mrmir --agent oracle --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/mrmir_full_oracle"
+  bjob t-mrmir 90 $CAVR eval --dataset mrmir --preset $PR --episodes $((EP / 2)) --batch $MB --out "$W/mrmir_full_cavr"
+  bjob t-mrmir-oracle 90 $CAVR eval --dataset mrmir --agent oracle --preset $PR --episodes $((EP / 2)) --batch $MB --out "$W/mrmir_full_oracle"
   bjob t-category 60 $CAVR sweep --agent category --param label_noise --values 0,0.5 --preset $PR --episodes $((EP / 2)) --batch $((EB / 2)) --out "$W/roomr_full_category"
   bjob t-coverage 60 $CAVR eval --agent coverage --preset $PR --episodes $EP --batch $EB --out "$W/roomr_full_coverage"
   bjob d-scan200 40 $CAVR eval --preset $PR --episodes $DG --batch $DG --set render_kernel=scan --out "$W/diag/standard_cpu200"

@@ -291,6 +291,8 @@ def main(argv=None) -> int:
     a bad argument, dataset, encoder checkpoint, training run folder or file)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     enable_compile_cache()
+    if os.environ.get("CAVR_DEVICE_LOCK"):  # runs take turns (eval.jobs.runner.take_device_turn)
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     try:
         args = build_parser().parse_args(argv)
     except UsageError as err:

@@ -10,6 +10,7 @@ end, each under a temporary name and then renamed.
 from __future__ import annotations
 
 import csv
+import fcntl
 import glob
 import io
 import json
@@ -91,6 +92,26 @@ def _compile(program, inputs, desc: str, program_id: tuple | None = None):
     return compiled
 
 
+_DEVICE_TURN = []  # the open lock file, once this process has its turn on the device
+
+
+def take_device_turn() -> float:
+    """With ``$CAVR_DEVICE_LOCK`` naming a file, waits for that file's lock and keeps it until
+    the process ends; returns the seconds waited. Runs that share one accelerator then
+    compile side by side (on the host) but run one at a time: XLA keeps the device memory a
+    run has grown until its process exits, so two runs at once could add up past the card
+    (`eval.cli.main` turns XLA's preallocation off under this variable, so that a run
+    still compiling holds none)."""
+    path = os.environ.get("CAVR_DEVICE_LOCK")
+    if not path or _DEVICE_TURN:
+        return 0.0
+    t0 = time.perf_counter()
+    fh = open(path, "a")
+    fcntl.flock(fh, fcntl.LOCK_EX)  # the OS lets go of it when the process ends
+    _DEVICE_TURN.append(fh)
+    return time.perf_counter() - t0
+
+
 def run_batches(program: Callable, params, arrays: dict, n: int, batch: int, seed: int,
                 models, part_dir: str, rows_fn: Callable, desc: str, name: str = "batch",
                 place: Callable | None = None, batch_ids=None,
@@ -125,6 +146,10 @@ def run_batches(program: Callable, params, arrays: dict, n: int, batch: int, see
             compiled = (_compile(program, inputs, desc, program_id)
                         if hasattr(program, "lower") else program)
             compile_s = time.perf_counter() - t0
+            waited = take_device_turn()
+            if waited > 1:
+                tqdm.write(f"{desc}: waited {waited:.0f} s for the device "
+                           "($CAVR_DEVICE_LOCK)", file=sys.stderr)
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(*inputs))
         dt = time.perf_counter() - t0
