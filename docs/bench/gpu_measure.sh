@@ -5,9 +5,10 @@
 # .whl/gpu26.sh and the committed tree to .whl/cur (with its commit in .whl/cur/COMMIT); then, on
 # the device, in the repo root:
 #   PHASE=T LIMIT=560 bash .whl/gpu26.sh > $OUT/stdout.txt 2>&1
-# Session 22 ran FT and T1 (tables in docs/results/wave_h200) and T2's t-mrmir, all before the
-# float32 products. Order for the next GPU (issue 24): T (every table, compared row by row
-# with docs/results/wave_h200: what the float32 products moved on the GPU), E, then B (NB=1000).
+# Session 22 ran FT and T1 (TF32, docs/results/wave_h200). Session 23 ran T (every table,
+# docs/results/wave_h100) and E but its sweep13 and render64. Order for the next GPU (issue 24):
+# PHASE=E SKIP="e-cold e-warm stages render128 step64 compile" (sweep13, render64), then B
+# with NB=1000.
 # Phases: T (T1 and T2 side by side: PAR jobs at a time compile on the host while
 # $CAVR_DEVICE_LOCK lets one at a time run on the GPU, eval.jobs.runner.take_device_turn),
 # FT (both levels' 77K encoders, the pick of the shipped one, then T1 in the same call),
@@ -117,6 +118,14 @@ E)  # issue 24: benchmarks, in priority order
   job step64 60 timeout 240 $CAVR bench step --batch $RB --resolution $RR --parts --skip-ref --json "$W/step64.json"
   CAVR_CACHE=/tmp/cache_e job sweep13 120 $CAVR bench sweep --preset $PR --param epsilon_d --values $SV --episodes $EP --batch $SB --devices 1 --reps 1 --skip-ref --json "$W/sweep13.json"
   job compile 60 $CAVR bench compile --preset $PR --batch 2 --json "$W/compile.json"
+  # session 23: the cold compile took 65 s against the issue's 28 s, with the program's jaxpr
+  # the same size since 2316cd7 (40.4K equations against 40.5K); an older snapshot's code in
+  # .whl/old (cavr_jax envs eval train only) compiles side by side, both without the caches
+  if [ -d .whl/old ]; then
+    CAVR_JIT_CACHE=0 job compile-new 60 $CAVR bench compile --preset $PR --batch 2 --json "$W/compile_new.json"
+    CAVR_JIT_CACHE=0 PYTHONPATH=${PYTHONPATH/.whl\/cur/.whl\/old} job compile-old 60 \
+      $PY -m eval.cli.main bench compile --preset $PR --batch 2 --json "$W/compile_old.json"
+  fi
   job render64 60 $CAVR bench render --batch $RB --resolution $RR --chunks 1,pallas,pallas-shade --json "$W/render64.json"
   ;;
 B)  # issue 22 item 4: the hard level with the paper preset
