@@ -2,8 +2,9 @@
 # The GPU measurement script of issues 22 and 24 (kept here because the ignored .whl/ folder
 # does not survive a fresh checkout). To use it: make .whl/ (ignored) with the cp312 wheels of
 # mujoco==3.17.0, mujoco-mjx==3.17.0, glfw, pyopengl, websockets, trimesh and flatbuffers, copy this file to
-# .whl/gpu26.sh and the committed tree to .whl/cur (with its commit in .whl/cur/COMMIT); then, on
-# the device, in the repo root:
+# .whl/gpu26.sh and the committed tree to .whl/cur (with its commit in .whl/cur/COMMIT; for
+# phases E and B leave docs/ out of the copy: the tree, the wheels and two copies of
+# docs/results come near the 64 MiB a call may carry); then, on the device, in the repo root:
 #   PHASE=T LIMIT=560 bash .whl/gpu26.sh > $OUT/stdout.txt 2>&1
 # Session 22 ran FT and T1 (TF32, docs/results/wave_h200). Session 23 ran T (every table,
 # docs/results/wave_h100) and E but its sweep13 and render64. Order for the next GPU (issue 24):
