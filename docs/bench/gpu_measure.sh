@@ -122,10 +122,11 @@ E)  # issue 24: benchmarks, in priority order
   # session 23: the cold compile took 65 s against the issue's 28 s, with the program's jaxpr
   # the same size since 2316cd7 (40.4K equations against 40.5K); an older snapshot's code in
   # .whl/old (cavr_jax envs eval train only) compiles side by side, both without the caches
+  # (python -P: the repo root, which `python -m` puts first on sys.path, holds today's code)
   if [ -d .whl/old ]; then
     CAVR_JIT_CACHE=0 job compile-new 60 $CAVR bench compile --preset $PR --batch 2 --json "$W/compile_new.json"
     CAVR_JIT_CACHE=0 PYTHONPATH=${PYTHONPATH/.whl\/cur/.whl\/old} job compile-old 60 \
-      $PY -m eval.cli.main bench compile --preset $PR --batch 2 --json "$W/compile_old.json"
+      $PY -P -m eval.cli.main bench compile --preset $PR --batch 2 --json "$W/compile_old.json"
   fi
   job render64 60 $CAVR bench render --batch $RB --resolution $RR --chunks 1,pallas,pallas-shade --json "$W/render64.json"
   ;;
