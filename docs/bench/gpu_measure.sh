@@ -43,7 +43,9 @@ else
 fi
 export PYTHONUNBUFFERED=1 MUJOCO_GL=disable
 export CAVR_CACHE=${CAVR_CACHE:-/tmp/cavr_cache}
-CAVR="$PY -m eval.cli.main"
+# python -P: without it `python -m` puts the repo root (the call's working tree) first on
+# sys.path, so the snapshot .whl/cur (and an encoder shipped into it, phase FT) was not what ran
+CAVR="$PY -P -m eval.cli.main"
 # datasets generated beforehand (.whl/cache, made on the CPU with the same generator): the
 # device machine then spends no call generating them (session 22: 110 s for roomr test 1000).
 # Phase T's job 'gencheck' generates 50 episodes here and compares their file with the carried
@@ -54,7 +56,7 @@ if [ -d .whl/cache ]; then
   done
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null | tee "$W/gpu.txt"
-$PY -c "import jax; print('jax', jax.__version__, jax.devices())" 2>&1 | tee -a "$W/gpu.txt"
+$PY -P -c "import jax; print('jax', jax.__version__, jax.devices())" 2>&1 | tee -a "$W/gpu.txt"
 (cd .whl/cur && cat COMMIT 2>/dev/null) | tee -a "$W/gpu.txt"
 
 pack() {
@@ -149,11 +151,11 @@ B)  # issue 22 item 4: the hard level with the paper preset
 FT)  # issue 24: both 77K encoders, the pick, then T1 with the picked encoder (one call)
   job enc-hard 60 $CAVR train-encoder --level hard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-hard"
   job enc-std 60 $CAVR train-encoder --level standard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-std"
-  job compare-all 30 $PY -m train.compare_encoders --encoder .whl/cur/cavr_jax/checkpoints/default \
+  job compare-all 30 $PY -P -m train.compare_encoders --encoder .whl/cur/cavr_jax/checkpoints/default \
     --encoder "$W/enc-hard/encoder" --encoder "$W/enc-std/encoder" --test-pairs $CMP --json "$W/compare_all.json"
   # the rule, fixed before any result: the highest mean of the standard and the hard test
   # AUC; the shipped encoder stays unless a new one is strictly higher
-  PICK=$($PY -c "
+  PICK=$($PY -P -c "
 import json, sys
 recs = json.load(open(sys.argv[1]))
 mean = {}
@@ -166,7 +168,7 @@ print('default' if mean[best] <= mean[ship] else best.rstrip('/').split('/')[-2]
 " "$W/compare_all.json" 2>/dev/null || echo default)
   echo "== pick: $PICK" | tee "$W/pick.txt"
   if [ "$PICK" != default ]; then
-    job ship 30 $PY -m train.ship_encoder --run "$W/$PICK" --dest "$W/shipped/encoder" --test-pairs $CMP \
+    job ship 30 $PY -P -m train.ship_encoder --run "$W/$PICK" --dest "$W/shipped/encoder" --test-pairs $CMP \
       --command "cavr train-encoder --level $( [ "$PICK" = enc-std ] && echo standard || echo hard) --pairs $PAIRS --epochs $EPOCHS (GPU)"
     if [ -f "$W/shipped/encoder/encoder_config.json" ]; then
       rm -rf .whl/cur/cavr_jax/checkpoints/default && cp -r "$W/shipped/encoder" .whl/cur/cavr_jax/checkpoints/default
@@ -183,23 +185,23 @@ T1)  # issue 24 item 5: the README's roomr tables (standard level), from one cod
   job t-hard-oracle 60 $CAVR eval --level hard --agent oracle --preset $PR --episodes $EP --batch $EB --out "$W/roomr_hard_full_oracle"
   job t-hard-cavr 60 $CAVR eval --level hard --preset $PR --episodes $EP --batch $EB --out "$W/roomr_hard_full_cavr"
   # what moved since session 22's tables (made before the float32 products), row by row
-  job t-compare 5 $PY -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
+  job t-compare 5 $PY -P -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
   # the GPU-CPU gap (RESULTS, "GPU against CPU"): the first 200 with the CPU's frame kernel,
   # row by row against the CPU's own run of them
   job d-scan200 40 $CAVR eval --preset $PR --episodes $DG --batch $DG --set render_kernel=scan --out "$W/diag/standard_cpu200"
-  job d-compare 5 $PY -m eval.bench.compare_rows "$W/diag" .whl/cur/docs/results/wave_cpu_checks
+  job d-compare 5 $PY -P -m eval.bench.compare_rows "$W/diag" .whl/cur/docs/results/wave_cpu_checks
   ;;
 T2)  # issue 24 item 5: mrmir, the epsilon_d sweep and the ablation
   job t-mrmir 90 $CAVR eval --dataset mrmir --preset $PR --episodes $((EP / 2)) --batch $MB --out "$W/mrmir_full_cavr"
   job t-mrmir-oracle 90 $CAVR eval --dataset mrmir --agent oracle --preset $PR --episodes $((EP / 2)) --batch $MB --out "$W/mrmir_full_oracle"
   job t-epsd 120 $CAVR sweep --param epsilon_d --values $TV --preset $PR --episodes $EP --batch $TB --out "$W/roomr_full_epsd"
   job t-ablate 120 $CAVR ablate --preset $PR --episodes $((EP / 2)) --batch $((EB / 4)) --out "$W/roomr_full_ablate"
-  job t2-compare 5 $PY -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
+  job t2-compare 5 $PY -P -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
   ;;
 T)  # issue 24 item 5: T1 and T2 side by side (PAR jobs at a time), then the comparisons
   GN=50; [ "$TINY" = 1 ] && GN=4
   export CAVR_DEVICE_LOCK=$W/.gpu.lock  # compile side by side, run one at a time on the GPU
-  bjob gencheck 20 env CAVR_CACHE=/tmp/gencheck $PY -c "
+  bjob gencheck 20 env CAVR_CACHE=/tmp/gencheck $PY -P -c "
 import json, os, sys
 from eval.jobs.datasets import get_dataset
 _, here = get_dataset('roomr', 'test', $GN, 0)
@@ -225,8 +227,8 @@ print('gencheck:', name, 'generated here', here['npz_sha256'][:16], 'carried', t
   bjob d-scan200 40 $CAVR eval --preset $PR --episodes $DG --batch $DG --set render_kernel=scan --out "$W/diag/standard_cpu200"
   bjob t-null 30 $CAVR eval --agent null --episodes $EP --batch $EB --out "$W/roomr_null"
   wait
-  job t-compare 5 $PY -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
-  job d-compare 5 $PY -m eval.bench.compare_rows "$W/diag" .whl/cur/docs/results/wave_cpu_checks
+  job t-compare 5 $PY -P -m eval.bench.compare_rows "$W" .whl/cur/docs/results/wave_h200
+  job d-compare 5 $PY -P -m eval.bench.compare_rows "$W/diag" .whl/cur/docs/results/wave_cpu_checks
   ;;
 esac
 echo "== done at $(( $(date +%s) - T0 )) s"
