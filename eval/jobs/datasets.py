@@ -14,11 +14,15 @@ from eval.jobs.files import cache_dir, temp_name, write_bytes_atomic
 def write_dataset(out_dir: str, arrays: dict, manifest: dict) -> dict:
     """Writes a dataset folder (`envs.dataset.dataset_files`), each file atomically; returns
     the manifest as written (with the npz's SHA-256)."""
-    os.makedirs(out_dir, exist_ok=True)
     files = ds.dataset_files(arrays, manifest)
+    _write_files(out_dir, files)
+    return json.loads(dict(files)["manifest.json"])
+
+
+def _write_files(out_dir: str, files) -> None:
+    os.makedirs(out_dir, exist_ok=True)
     for name, payload in files:
         write_bytes_atomic(os.path.join(out_dir, name), payload)
-    return json.loads(dict(files)["manifest.json"])
 
 
 def check_writable(folder: str) -> None:
@@ -62,8 +66,9 @@ def get_dataset(family, split, episodes, seed, data=None, level="standard"):
         except ds.DatasetError:
             pass  # stale or damaged cache entry: regenerate it
     arrays, manifest = generate_with_progress(family, split, n, seed, level=level)
+    files = ds.dataset_files(arrays, manifest)  # the npz serialised once, hashed in its manifest
     try:
-        manifest = write_dataset(folder, arrays, manifest)
-    except OSError:  # a read-only cache is not an error
-        manifest = json.loads(dict(ds.dataset_files(arrays, manifest))["manifest.json"])
-    return arrays, manifest
+        _write_files(folder, files)
+    except OSError:
+        pass  # a read-only cache is not an error
+    return arrays, json.loads(dict(files)["manifest.json"])
