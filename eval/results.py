@@ -110,9 +110,12 @@ def episode_rows(arrays, rows, out) -> list[dict]:
 
 def mean_ci(x, lo=0.0, hi=None, z: float = 1.96, key: str = "ci95") -> dict:
     """Mean and a normal-approximation interval (95% at z = 1.96) under `key`, clipped to
-    [lo, hi]."""
+    [lo, hi]. The values are clipped to [lo, hi] first: a float32 sum can put a bounded metric a
+    rounding step outside its range (a coverage of 1.0000000060), and the interval must then
+    still contain the mean."""
     x = np.asarray(x, float)
     x = x[np.isfinite(x)]
+    x = np.clip(x, -np.inf if lo is None else lo, np.inf if hi is None else hi)
     if len(x) == 0:
         return {"mean": None, key: None, "n": 0}
     half = z * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else 0.0
