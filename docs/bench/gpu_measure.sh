@@ -9,7 +9,7 @@
 # Session 22 ran FT and T1 (TF32, docs/results/wave_h200). Session 23 ran T (every table,
 # docs/results/wave_h100) and E but its sweep13 and render64. Order for the next GPU (issue 24):
 # PHASE=E SKIP="e-cold e-warm stages render128 step64 compile" (sweep13, render64), then B
-# with NB=1000.
+# with NB=1000. Session 24 ran those; next: PHASE=B2 NB=1000 (the rest of B), then PHASE=C.
 # Phases: T (T1 and T2 side by side: PAR jobs at a time compile on the host while
 # $CAVR_DEVICE_LOCK lets one at a time run on the GPU, eval.jobs.runner.take_device_turn),
 # FT (both levels' 77K encoders, the pick of the shipped one, then T1 in the same call),
@@ -147,6 +147,32 @@ B)  # issue 22 item 4: the hard level with the paper preset
   bjob b-mrmir-category 60 $CAVR eval --dataset mrmir $H --batch $BB --agent category --out "$W/hard_paper_mrmir_category"
   bjob b-ablate 60 $CAVR ablate $H --batch $((BB / 2)) --out "$W/hard_paper_ablate"
   wait
+  ;;
+B2)  # session 24's phase B finished four of its eight jobs: the rest. The epsilon_d sweep
+  # resumes from its first 18 batches (carried in .whl/resume, made with the same code and
+  # dataset: config.json must match); hard mrmir has 500 test apartments
+  BP=paper; [ "$TINY" = 1 ] && BP=quick
+  H="--level hard --preset $BP --episodes $NB"
+  MN=$(( NB < 500 ? NB : 500 ))
+  # the resumed sweep must keep its batch (36, config.json), which fits an H200 only
+  EB7=$(( (BB + 6) / 7 ))
+  if [ "$BIG" = 1 ] && [ "$TINY" != 1 ] && [ -d .whl/resume ]; then
+    for d in .whl/resume/*/; do cp -r "$d" "$W/"; done; EB7=36
+  fi
+  export CAVR_DEVICE_LOCK=$W/.gpu.lock
+  bjob b-epsd 60 $CAVR sweep $H --batch $EB7 --param epsilon_d --values 1,2,3,4,5,6,7 --out "$W/hard_paper_epsd"
+  bjob b-mrmir-cavr 60 $CAVR eval --dataset mrmir --level hard --preset $BP --episodes $MN --batch $BB --out "$W/hard_paper_mrmir_cavr"
+  bjob b-mrmir-category 60 $CAVR sweep --dataset mrmir --level hard --preset $BP --episodes $MN --batch $((BB / 2)) --agent category --param label_noise --values 0,0.5 --out "$W/hard_paper_mrmir_category"
+  bjob b-ablate 60 $CAVR ablate $H --batch $((BB / 2)) --out "$W/hard_paper_ablate"
+  wait
+  ;;
+C)  # issue 24 item 3: the cold compile against its 25 s target. The whole program beside its
+  # five stages compiled apart, 5 at a time (16 host cores), then XLA without its three
+  # while-loop passes (the suite's setting), each cold
+  S5=5; [ "$TINY" = 1 ] && S5=2
+  CAVR_JIT_CACHE=0 job c-split 60 $CAVR bench compile --preset $PR --batch $EB --stages-threads $S5 --json "$W/compile_split.json"
+  CAVR_JIT_CACHE=0 XLA_FLAGS="--xla_disable_hlo_passes=while-loop-invariant-code-motion,simplify-while-loops,while-loop-constant-sinking" \
+    job c-nowhile 60 $CAVR bench compile --preset $PR --batch $EB --json "$W/compile_nowhile.json"
   ;;
 FT)  # issue 24: both 77K encoders, the pick, then T1 with the picked encoder (one call)
   job enc-hard 60 $CAVR train-encoder --level hard --pairs $PAIRS --epochs $EPOCHS --quiet --out "$W/enc-hard"

@@ -6,6 +6,10 @@ XLA's compile. It also counts the program's jaxpr equations by the source functi
 made them (nested scans and conds included), the measure that guided the cuts listed in
 the README's performance section. With the compile cache on (the default), a program
 compiled before on this machine loads from disk; `CAVR_JIT_CACHE=0` measures a cold compile.
+With `--stages-threads N` the same run also compiles the episode's five stages as separate
+programs (`cavr bench stages`' functions), N of XLA's compiles at a time, and records how long
+that takes against the whole program: what splitting the program would save on a machine with
+several cores.
 """
 
 from __future__ import annotations
@@ -56,6 +60,48 @@ def equations_by_function(closed_jaxpr) -> collections.Counter:
     return counts
 
 
+def split_compile(cfg, params, models, tasks, keys, threads: int) -> dict:
+    """The episode's five stages (`eval.bench.stages`, each `vmap`ped over the rooms) traced
+    and lowered one after the other, each from the previous stage's output shapes, then
+    XLA-compiled `threads` at a time: {trace_lower_s, compile_wall_s, total_s, stages: {name:
+    {trace_s, lower_s, compile_s}}}. Tracing holds Python's lock, so only XLA's compiles
+    overlap."""
+    import concurrent.futures
+
+    from eval.bench.stages import AXES, stage_functions
+
+    fns = {k: jax.jit(jax.vmap(f, in_axes=AXES[k])) for k, f in stage_functions(cfg).items()}
+    P, T, M, K = params, tasks, models, keys  # later stages get the earlier ones' shapes
+    lowered, per = {}, {}
+
+    def lower(name, *args):
+        t0 = time.perf_counter()
+        traced = fns[name].trace(*args)
+        t1 = time.perf_counter()
+        lowered[name] = traced.lower()
+        per[name] = {"trace_s": t1 - t0, "lower_s": time.perf_counter() - t1}
+        return traced.out_info
+
+    t0 = time.perf_counter()
+    ag = lower("walkthrough", P, T, M, K)
+    us, ag, drift, start = lower("unshuffle", P, T, M, K, ag)
+    ag = lower("plan", P, T, M, K, ag)
+    us = lower("rearrange", P, T, K, us, ag, drift)
+    lower("settle_metrics", P, T, us, start)
+    t1 = time.perf_counter()
+
+    def compile_one(name):
+        c0 = time.perf_counter()
+        lowered[name].compile()
+        per[name]["compile_s"] = time.perf_counter() - c0
+
+    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+        list(pool.map(compile_one, list(lowered)))
+    t2 = time.perf_counter()
+    return {"threads": threads, "trace_lower_s": t1 - t0, "compile_wall_s": t2 - t1,
+            "total_s": t2 - t0, "stages": per}
+
+
 def bench_compile(a) -> dict:
     from eval import episode as EP
 
@@ -82,7 +128,18 @@ def bench_compile(a) -> dict:
             "stablehlo_lines": lowered.as_text().count("\n"),
             "top_functions": [{"file": f, "function": fn, "equations": n,
                                "share": n / total}
-                              for (f, fn), n in counts.most_common(a.top)]}
+                              for (f, fn), n in counts.most_common(a.top)],
+            **split_record(a, cfg, params, enc, tasks, keys, t3 - t0)}
+
+
+def split_record(a, cfg, params, enc, tasks, keys, whole_s) -> dict:
+    """`--stages-threads N`: {"split": split_compile's record, with the whole program's
+    seconds over the split's as `speedup`} (nothing without the option)."""
+    if not getattr(a, "stages_threads", None):
+        return {}
+    rec = split_compile(cfg, params, enc, tasks, keys, a.stages_threads)
+    rec["speedup"] = whole_s / rec["total_s"]
+    return {"split": rec}
 
 
 def run(a) -> int:

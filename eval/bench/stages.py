@@ -29,6 +29,10 @@ import jax.numpy as jnp
 import numpy as np
 
 STAGES = ("walkthrough", "unshuffle", "plan", "rearrange", "settle_metrics")
+# each stage's vmap axes: the rooms' axis of its arguments (None: shared by the batch)
+AXES = {"walkthrough": (None, 0, None, 0), "unshuffle": (None, 0, None, 0, 0),
+        "plan": (None, 0, None, 0, 0), "rearrange": (None, 0, 0, 0, 0, 0),
+        "settle_metrics": (None, 0, 0, 0)}
 
 
 def stage_functions(cfg):
@@ -136,10 +140,7 @@ def bench_stages(a) -> dict:
            "steps": {"walkthrough": cfg.walk_steps + 1, "unshuffle": cfg.unshuffle_steps + 1,
                      "rearrange": cfg.rearrange_steps, "settle": cfg.settle_steps},
            "stages": {}, "environment": {}}
-    axes = {"walkthrough": (None, 0, None, 0), "unshuffle": (None, 0, None, 0, 0),
-            "plan": (None, 0, None, 0, 0), "rearrange": (None, 0, 0, 0, 0, 0),
-            "settle_metrics": (None, 0, 0, 0)}
-    batched = {k: jax.jit(jax.vmap(f, in_axes=axes[k]))
+    batched = {k: jax.jit(jax.vmap(f, in_axes=AXES[k]))
                for k, f in stage_functions(cfg).items()}
     tasks = [b[1] for b in host]
     keys = [b[2] for b in host]

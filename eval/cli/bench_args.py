@@ -81,6 +81,10 @@ def add_bench(sub, leaf) -> None:
     _program_options(c)
     c.add_argument("--top", type=positive_int("--top"), default=15,
                    help="source functions listed (default 15)")
+    c.add_argument("--stages-threads", type=positive_int("--stages-threads"), default=None,
+                   help="also compile the episode's five stages as separate programs, N XLA "
+                        "compiles at a time, beside the whole program (what splitting the "
+                        "program would save of a cold compile)")
     c.add_argument("--json", default=None, help="also write the record here")
     leaf(c, "eval.bench.compile:run")
 
