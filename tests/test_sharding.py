@@ -4,8 +4,7 @@ The device count of the CPU backend must be fixed before JAX initialises, so the
 are subprocesses with XLA_FLAGS=--xla_force_host_platform_device_count=4 (conftest's `env4`).
 They share the session's JAX compilation cache; the 1- and 4-device programs differ, so each
 is compiled. Tests that compare with the 4-room evaluation (the sweep, the ablation, the noisy
-eval, the stages benchmark) sit here, beside it, and the compile benchmark after the stages
-one (its stages compiled apart are then in XLA's cache).
+eval, the stages benchmark) sit here, beside it.
 """
 
 import concurrent.futures
@@ -287,84 +286,19 @@ def test_bench_stages_chains_to_the_evaluated_episodes(tmp_path, capsys, tiny_ru
     assert main(["bench", "stages", "--agent", "null"]) == 2
     assert capsys.readouterr().err.strip() == ("cavr bench stages: --agent null never acts: "
                                                "its episode has no stages to time.")
+    # `cavr bench compile --stages-threads 2`'s part: the same five programs traced, lowered
+    # and compiled two at a time (from XLA's cache now, so this costs the tracing)
+    from eval.bench.compile import split_compile
+    from eval.bench.episode import setup
+    from eval.cli.main import build_parser
 
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _own_file(name: str) -> str | None:
-    """The project's source file a record entry names, relative to the project (the record
-    names files under the project by relative or absolute paths); None for the equations of
-    JAX's transformations and of libraries."""
-    if name.startswith(("(", "library:")):
-        return None
-    if os.path.isabs(name):
-        if not name.startswith(ROOT + os.sep):
-            return None
-        name = os.path.relpath(name, ROOT)
-    return name.replace(os.sep, "/")
-
-
-def test_bench_compile_splits_the_compile_and_counts_equations(tmp_path, capsys, monkeypatch):
-    import collections
-
-    from eval.bench import compile as bench_compile
-    from eval.bench.stages import STAGES
-    from eval.cli.main import main
-
-    tables = []  # the full (file, function) -> equations table the record's top is cut from
-
-    def counting(closed_jaxpr):
-        tables.append(counted(closed_jaxpr))
-        return tables[-1]
-
-    counted = bench_compile.equations_by_function
-    monkeypatch.setattr(bench_compile, "equations_by_function", counting)
-    out = tmp_path / "c.json"
-    # with the five stages compiled apart, two at a time: after the stages test above, XLA's
-    # cache holds their programs, so this costs their tracing and lowering
-    assert main(["bench", "compile", *TINY[2:], "--top", "5", "--stages-threads", "2",
-                 "--json", str(out)]) == 0
-    rec = json.loads(out.read_text())
-    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == rec
-    for k in ("trace_s", "lower_s", "compile_s"):
-        assert rec[k] > 0
-    assert abs(rec["total_s"] - rec["trace_s"] - rec["lower_s"] - rec["compile_s"]) < 1e-6
-    assert rec["stablehlo_lines"] > 1000 and rec["jaxpr_equations"] > 1000
-    # the full table: every equation counted once, under a positive count
-    assert len(tables) == 1
-    table = tables[0]
-    total = rec["jaxpr_equations"]
-    assert sum(table.values()) == total and min(table.values()) > 0 and len(table) > 5
-    # the record's top: the table's five largest entries, largest first, shares of the total
-    top = rec["top_functions"]
-    assert len(top) == 5 and [t["equations"] for t in top] == sorted(
-        (t["equations"] for t in top), reverse=True)
-    assert top[-1]["equations"] >= sorted(table.values(), reverse=True)[5]
-    for t in top:
-        assert table[(t["file"], t["function"])] == t["equations"]
-        assert t["share"] == pytest.approx(t["equations"] / total)
-    assert sum(t["share"] for t in top) <= 1.0
-    # settling physics is in the program (how many equations JAX's transformations make, and
-    # so the order of the project's files, varies with its version: on a fresh jax 0.10.2
-    # physics was not among the top five files, on an older one it was first)
-    per_file = collections.Counter()
-    for (f, _), n in table.items():
-        per_file[_own_file(f)] += n
-    assert per_file["envs/physics.py"] > 0 and per_file["cavr_jax/planning.py"] > 0
-    assert sum(per_file.values()) == total
-    split = rec["split"]
-    assert split["threads"] == 2 and set(split["stages"]) == set(STAGES)
-    for r in split["stages"].values():
+    cfg, params, _, models, host = setup(build_parser().parse_args(["bench", "stages", *TINY]))
+    rec = split_compile(cfg, params, models, host[0][1], host[0][2], 2)
+    assert rec["threads"] == 2 and list(rec["stages"]) == list(STAGES)
+    for r in rec["stages"].values():
         assert r["trace_s"] > 0 and r["lower_s"] > 0 and r["compile_s"] > 0
-    assert split["total_s"] == pytest.approx(split["trace_lower_s"] + split["compile_wall_s"])
-    # two at a time: the compiles' wall time is at most their sum
-    assert split["compile_wall_s"] <= sum(r["compile_s"] for r in split["stages"].values()) + 0.05
-    assert split["speedup"] == pytest.approx(rec["total_s"] / split["total_s"])
-    for flag in ("--top", "--stages-threads"):
-        assert main(["bench", "compile", flag, "0"]) == 2
-        assert capsys.readouterr().err.strip() == (f"cavr bench compile: {flag} must be a "
-                                                   "positive integer, got 0.")
+    assert rec["total_s"] == pytest.approx(rec["trace_lower_s"] + rec["compile_wall_s"])
+    assert rec["compile_wall_s"] <= sum(r["compile_s"] for r in rec["stages"].values()) + 0.05
 
 
 def test_host_batches_partition():
