@@ -75,37 +75,41 @@ def stage_functions(cfg):
 
 
 def environment_functions(cfg):
-    """{name: one room's function of (task, key)} of the environment alone: `env_<stage>`
-    renders and steps for the stage's number of steps (actions cycling through move ahead,
-    rotate left and right; interactions as the stage has them), `render` renders the
-    walkthrough's number of frames, turning between frames."""
+    """{name: (one room's function of (task, key, stage), stage)} of the environment alone:
+    `env_<stage>` renders and steps for the stage's number of steps (actions cycling through
+    move ahead, rotate left and right; interactions as the stage has them), `render` renders
+    the walkthrough's number of frames, turning between frames. The stage is a traced
+    argument, so loops of the same length and interactions are one function (the walkthrough's
+    and the unshuffle's, when their budgets match: one compiled program for both)."""
     from envs import env as E
     from envs.batching import per_room
 
     ecfg = cfg.env()
     zero3 = jnp.zeros(3, jnp.float32)
 
+    loops = {}
+
     def env_loop(stage, steps, interactions):
-        def fn(task, key):
+        def fn(task, key, stage):
             def body(s, t):
                 s = E.observed(ecfg, s)
                 return E.step(ecfg, s, t % 3, zero3, interactions=interactions,
                               observe_now=False), s.obs.depth[0, 0]
             s0 = per_room(E.reset(ecfg, task, stage, observe_now=False), key)
             return jax.lax.scan(body, s0, jnp.arange(steps))[1]
-        return fn
+        return loops.setdefault((steps, interactions), fn), stage
 
-    def render(task, key):
+    def render(task, key, stage):
         def body(s, t):
             s = s.replace(heading=(s.heading + 1) % 4)
             return s, E.observed(ecfg, s).obs.depth[0, 0]
-        s0 = per_room(E.reset(ecfg, task, E.WALKTHROUGH, observe_now=False), key)
+        s0 = per_room(E.reset(ecfg, task, stage, observe_now=False), key)
         return jax.lax.scan(body, s0, jnp.arange(cfg.walk_steps + 1))[1]
 
     return {"env_walkthrough": env_loop(E.WALKTHROUGH, cfg.walk_steps + 1, False),
             "env_unshuffle": env_loop(E.UNSHUFFLE, cfg.unshuffle_steps + 1, False),
             "env_rearrange": env_loop(E.UNSHUFFLE, cfg.rearrange_steps, True),
-            "render": render}
+            "render": (render, E.WALKTHROUGH)}
 
 
 def _timed(fn, args_per_batch, reps: int) -> tuple[float, list[float], list]:
@@ -164,8 +168,10 @@ def bench_stages(a) -> dict:
         r.update(share=r["median_s"] / total,
                  ms_per_episode=1000.0 * r["median_s"] / a.episodes)
         rec["stages"][name] = r
-    for name, f in environment_functions(cfg).items():
-        c, times, _ = _timed(jax.jit(jax.vmap(f)), [(tasks[i], keys[i]) for i in range(n)],
+    programs = {}  # one jitted program per function: the same loop for two stages compiles once
+    for name, (f, stage_id) in environment_functions(cfg).items():
+        prog = programs.setdefault(f, jax.jit(jax.vmap(f, in_axes=(0, 0, None))))
+        c, times, _ = _timed(prog, [(tasks[i], keys[i], jnp.int32(stage_id)) for i in range(n)],
                              a.reps)
         med = statistics.median(times)
         rec["environment"][name] = {"compile_s": c, "median_s": med, "times_s": times,
