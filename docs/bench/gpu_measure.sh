@@ -9,7 +9,8 @@
 # Session 22 ran FT and T1 (TF32, docs/results/wave_h200). Session 23 ran T (every table,
 # docs/results/wave_h100) and E but its sweep13 and render64. Order for the next GPU (issue 24):
 # PHASE=E SKIP="e-cold e-warm stages render128 step64 compile" (sweep13, render64), then B
-# with NB=1000. Session 24 ran those; next: PHASE=B2 NB=1000 (the rest of B), then PHASE=C.
+# with NB=1000. Session 24 ran those and B's first five jobs; next: PHASE=B NB=1000
+# SKIP="b-bench b-cavr b-oracle b-coverage b-category" (the rest of B), then PHASE=C.
 # Phases: T (T1 and T2 side by side: PAR jobs at a time compile on the host while
 # $CAVR_DEVICE_LOCK lets one at a time run on the GPU, eval.jobs.runner.take_device_turn),
 # FT (both levels' 77K encoders, the pick of the shipped one, then T1 in the same call),
@@ -132,9 +133,16 @@ E)  # issue 24: benchmarks, in priority order
   fi
   job render64 60 $CAVR bench render --batch $RB --resolution $RR --chunks 1,pallas,pallas-shade --json "$W/render64.json"
   ;;
-B)  # issue 22 item 4: the hard level with the paper preset
+B)  # issue 22 item 4: the hard level with the paper preset. Session 24 ran its first five
+  # jobs; the rest: SKIP="b-bench b-cavr b-oracle b-coverage b-category". On an H200 the
+  # epsilon_d sweep resumes from session 24's first 18 batches (carried in .whl/resume, made
+  # with the same code, dataset and batch: config.json must match; an H100's batch differs)
   BP=paper; [ "$TINY" = 1 ] && BP=quick
   H="--level hard --preset $BP --episodes $NB"
+  HM="--dataset mrmir --level hard --preset $BP --episodes $(( NB < 500 ? NB : 500 ))"  # 500 test apartments
+  if [ "$BIG" = 1 ] && [ "$TINY" != 1 ] && [ -d .whl/resume ]; then
+    for d in .whl/resume/*/; do cp -r "$d" "$W/"; done
+  fi
   job b-bench 60 $CAVR bench episode --level hard --preset $BP --episodes $NB --batch $BB --devices 1 --reps 1 --json "$W/bench_paper.json"
   # the timing alone; then the tables side by side (compiling), one at a time on the GPU
   export CAVR_DEVICE_LOCK=$W/.gpu.lock
@@ -143,26 +151,8 @@ B)  # issue 22 item 4: the hard level with the paper preset
   bjob b-coverage 60 $CAVR eval $H --batch $BB --agent coverage --out "$W/hard_paper_coverage"
   bjob b-category 60 $CAVR sweep $H --batch $((BB / 2)) --agent category --param label_noise --values 0,0.5 --out "$W/hard_paper_category"
   bjob b-epsd 60 $CAVR sweep $H --batch $(( (BB + 6) / 7 )) --param epsilon_d --values 1,2,3,4,5,6,7 --out "$W/hard_paper_epsd"
-  bjob b-mrmir-cavr 60 $CAVR eval --dataset mrmir $H --batch $BB --out "$W/hard_paper_mrmir_cavr"
-  bjob b-mrmir-category 60 $CAVR eval --dataset mrmir $H --batch $BB --agent category --out "$W/hard_paper_mrmir_category"
-  bjob b-ablate 60 $CAVR ablate $H --batch $((BB / 2)) --out "$W/hard_paper_ablate"
-  wait
-  ;;
-B2)  # session 24's phase B finished four of its eight jobs: the rest. The epsilon_d sweep
-  # resumes from its first 18 batches (carried in .whl/resume, made with the same code and
-  # dataset: config.json must match); hard mrmir has 500 test apartments
-  BP=paper; [ "$TINY" = 1 ] && BP=quick
-  H="--level hard --preset $BP --episodes $NB"
-  MN=$(( NB < 500 ? NB : 500 ))
-  # the resumed sweep must keep its batch (36, config.json), which fits an H200 only
-  EB7=$(( (BB + 6) / 7 ))
-  if [ "$BIG" = 1 ] && [ "$TINY" != 1 ] && [ -d .whl/resume ]; then
-    for d in .whl/resume/*/; do cp -r "$d" "$W/"; done; EB7=36
-  fi
-  export CAVR_DEVICE_LOCK=$W/.gpu.lock
-  bjob b-epsd 60 $CAVR sweep $H --batch $EB7 --param epsilon_d --values 1,2,3,4,5,6,7 --out "$W/hard_paper_epsd"
-  bjob b-mrmir-cavr 60 $CAVR eval --dataset mrmir --level hard --preset $BP --episodes $MN --batch $BB --out "$W/hard_paper_mrmir_cavr"
-  bjob b-mrmir-category 60 $CAVR sweep --dataset mrmir --level hard --preset $BP --episodes $MN --batch $((BB / 2)) --agent category --param label_noise --values 0,0.5 --out "$W/hard_paper_mrmir_category"
+  bjob b-mrmir-cavr 60 $CAVR eval $HM --batch $BB --out "$W/hard_paper_mrmir_cavr"
+  bjob b-mrmir-category 60 $CAVR sweep $HM --batch $((BB / 2)) --agent category --param label_noise --values 0,0.5 --out "$W/hard_paper_mrmir_category"
   bjob b-ablate 60 $CAVR ablate $H --batch $((BB / 2)) --out "$W/hard_paper_ablate"
   wait
   ;;

@@ -135,7 +135,7 @@ def bench_compile(a) -> dict:
 def split_record(a, cfg, params, enc, tasks, keys, whole_s) -> dict:
     """`--stages-threads N`: {"split": split_compile's record, with the whole program's
     seconds over the split's as `speedup`} (nothing without the option)."""
-    if not getattr(a, "stages_threads", None):
+    if not a.stages_threads:
         return {}
     rec = split_compile(cfg, params, enc, tasks, keys, a.stages_threads)
     rec["speedup"] = whole_s / rec["total_s"]
