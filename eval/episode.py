@@ -329,6 +329,22 @@ def _roomr_metrics(m: dict) -> dict:
             "start_energy": m["start_energy_total"], "end_energy": m["end_energy_total"]}
 
 
+def walkthrough_report(params: Params, task: E.Task, steps, close, floor) -> dict:
+    """The walkthrough's part of the episode's output: its steps, the reachable floor seen
+    (`coverage`) and the objects seen at all and from within `epsilon_d` (fractions)."""
+    valid_obj = task.fields["obj_valid"]
+    return {"steps_walkthrough": steps, "coverage": _coverage(floor, task),
+            "objects_seen_close": jnp.sum(valid_obj & (close <= params.epsilon_d))
+            / jnp.maximum(valid_obj.sum(), 1),
+            "objects_seen": jnp.sum(valid_obj & jnp.isfinite(close))
+            / jnp.maximum(valid_obj.sum(), 1)}
+
+
+def final_report(agent, m: dict, ag) -> dict:
+    """The episode's output from the settled room's metrics `m` and the final agent state."""
+    return {**_roomr_metrics(m), **executor.empty_report(), **agent.report(ag)}
+
+
 def _passive_episode(cfg: EpisodeConfig, agent, params: AG.AgentParams, task: E.Task, key):
     """The episode of an agent that declares it never acts (`passive`, the `null` agent):
     the room ends as shuffled, so its stages are not run (steps, coverage and objects seen
@@ -442,15 +458,11 @@ def run_episode(cfg: EpisodeConfig, params: Params, task: E.Task, models, key,
     rearrange_steps = us.steps
     us, m = settle_stage(cfg, task, us, start_state)
     valid_obj = task.fields["obj_valid"]
-    out = {
-        **_roomr_metrics(m), "steps_walkthrough": ws.steps, "steps_unshuffle": unshuffle_steps,
-        "steps_rearrange": rearrange_steps, "aligned_frames": aligned.sum(),
-        "coverage": _coverage(floor, task),
-        "objects_seen_close": jnp.sum(valid_obj & (close <= params.epsilon_d))
-        / jnp.maximum(valid_obj.sum(), 1),
-        "objects_seen": jnp.sum(valid_obj & jnp.isfinite(close)) / jnp.maximum(valid_obj.sum(), 1),
+    out = {  # the order of `eval.chained.chain`'s (later keys win)
+        **walkthrough_report(params, task, ws.steps, close, floor),
+        "steps_unshuffle": unshuffle_steps, "aligned_frames": aligned.sum(),
         **{k: v for k, v in plan.items() if k != "figures"},
-        **executor.empty_report(), **agent.report(ag),
+        "steps_rearrange": rearrange_steps, **final_report(agent, m, ag),
     }
     if not record:
         return out

@@ -8,6 +8,11 @@ import sys
 # three while-loop passes of XLA's simplification fixed point.
 SKIPPED_XLA_PASSES = ("--xla_disable_hlo_passes=while-loop-invariant-code-motion,"
                       "simplify-while-loops,while-loop-constant-sinking")
+# The suite's XLA_FLAGS: those passes skipped, and XLA's CPU fusion emitters (its newer,
+# MLIR-based code generator) off. The older emitters compile the tiny episode program in less
+# time (XLA's compile 25.5 s against 30.4 s, and 21.4 against 31.3, one process after
+# another) and give its rows to the byte (docs/PERFORMANCE.md#cpu-2-cores).
+SUITE_XLA_FLAGS = SKIPPED_XLA_PASSES + " --xla_cpu_use_fusion_emitters=false"
 
 # Tiny stages and frames: the episode program compiles as usual but runs in seconds.
 TINY = ["--set", "resolution=16", "--set", "walk_steps=30", "--set", "unshuffle_steps=30",

@@ -21,10 +21,11 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 # fixed point: skipping them takes about 9% off the tiny episode program's compile, with the
 # same outputs bitwise (docs/PERFORMANCE.md#compile). Appended to any XLA_FLAGS already set;
 # `env4` keeps them; the main job's test drops them (it runs XLA's whole pipeline).
-from cli_helpers import SKIPPED_XLA_PASSES  # noqa: E402
+# XLA's CPU fusion emitters are off too (`cli_helpers.SUITE_XLA_FLAGS`).
+from cli_helpers import SUITE_XLA_FLAGS  # noqa: E402
 
 if "xla_disable_hlo_passes" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + SKIPPED_XLA_PASSES).strip()
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + SUITE_XLA_FLAGS).strip()
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -8,7 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
-from cli_helpers import SKIPPED_XLA_PASSES, cli_many
+from cli_helpers import SUITE_XLA_FLAGS, cli_many
 
 
 def _eval(*args, env=None):
@@ -26,7 +26,7 @@ def test_main_job_quick_default_solves_some_episodes(tmp_path):
     # the README's `cavr eval`, with its quick default and XLA's optimisations on, as a user
     # runs it (the suite turns them off for its tiny programs, tests/conftest.py; here they
     # repay their compile: 8 quick episodes in 78 s instead of 88 s, the same rows)
-    flags = os.environ.get("XLA_FLAGS", "").replace(SKIPPED_XLA_PASSES, "").strip()
+    flags = os.environ.get("XLA_FLAGS", "").replace(SUITE_XLA_FLAGS, "").strip()
     r = _eval("--out", str(out), env=dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="0",
                                           XLA_FLAGS=flags))
     assert r.returncode == 0, r.stderr

@@ -301,6 +301,30 @@ def test_bench_stages_chains_to_the_evaluated_episodes(tmp_path, capsys, tiny_ru
     assert rec["compile_wall_s"] <= sum(r["compile_s"] for r in rec["stages"].values()) + 0.05
 
 
+def test_split_compile_eval_gives_the_whole_programs_rows(tmp_path, capsys, tiny_runs):
+    """`cavr eval --compile split` runs the five stage programs (`eval.chained`; the stages
+    test above has just compiled them, so XLA's cache holds them) and writes the rows of the
+    whole program's 4-room evaluation, to the byte; its bad input is one sentence."""
+    from eval.cli.main import main
+
+    d1, _ = tiny_runs
+    out = tmp_path / "split"
+    assert main(["eval", *TINY, "--compile", "split", "--out", str(out)]) == 0
+    assert (out / "episodes.csv").read_text() == (d1 / "episodes.csv").read_text()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["eval/compile"] == "split" and metrics["eval/devices"] == 1
+    assert json.loads((d1 / "metrics.json").read_text())["eval/compile"] == "whole"
+    capsys.readouterr()
+    for args, needle in ((("--devices", "4"), "--compile split runs on one device, got "
+                          "--devices 4"),
+                         (("--agent", "null"), "--agent null never acts")):
+        assert main(["eval", *TINY, "--compile", "split", *args,
+                     "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("cavr eval: ") and needle in err and "\n" not in err
+        assert not (tmp_path / "bad").exists()  # refused before the run folder is claimed
+
+
 def test_host_batches_partition():
     for nb in (0, 1, 5, 12, 13):
         for k in (1, 2, 3, 8):

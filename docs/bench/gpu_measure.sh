@@ -11,7 +11,8 @@
 # PHASE=E SKIP="e-cold e-warm stages render128 step64 compile" (sweep13, render64), then B
 # with NB=1000. Session 24 ran those and B's first five jobs; next: PHASE=B NB=1000
 # SKIP="b-bench b-cavr b-oracle b-coverage b-category" (the rest of B), then PHASE=C.
-# Phases: T (T1 and T2 side by side: PAR jobs at a time compile on the host while
+# Session 25 ran those (on an H100). Next: PHASE=D (the split eval, cold and warm).
+# Phases: D (`cavr eval --compile split` against the whole program, cold and warm), T (T1 and T2 side by side: PAR jobs at a time compile on the host while
 # $CAVR_DEVICE_LOCK lets one at a time run on the GPU, eval.jobs.runner.take_device_turn),
 # FT (both levels' 77K encoders, the pick of the shipped one, then T1 in the same call),
 # E (benchmarks, one at a time; render64 last, it was measured in session 20), B (hard level,
@@ -52,7 +53,7 @@ CAVR="$PY -P -m eval.cli.main"
 # Phase T's job 'gencheck' generates 50 episodes here and compares their file with the carried
 # ones (is generation the same on both machines?).
 if [ -d .whl/cache ]; then
-  for c in "$CAVR_CACHE" /tmp/cache_e; do
+  for c in "$CAVR_CACHE" /tmp/cache_e /tmp/cache_dw /tmp/cache_ds; do
     mkdir -p "$c"; for d in .whl/cache/*-v*; do [ -e "$c/$(basename "$d")" ] || cp -r "$d" "$c/"; done
   done
 fi
@@ -112,6 +113,14 @@ if [ "$TINY" != 1 ]; then
 fi
 
 case "$PHASE" in
+D)  # issue 24, item 3: `cavr eval --compile split` (eval.chained) against the whole program,
+  # cold (a fresh cache each) and then warm, the 1000 roomr test episodes at the full preset;
+  # one job at a time, nothing else on the host (the split's gain is its compiles' overlap)
+  CAVR_CACHE=/tmp/cache_dw job d-whole-cold 90 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/d_whole_cold"
+  CAVR_CACHE=/tmp/cache_ds job d-split-cold 60 $CAVR eval --preset $PR --episodes $EP --batch $EB --compile split --out "$W/d_split_cold"
+  CAVR_CACHE=/tmp/cache_dw job d-whole-warm 40 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/d_whole_warm"
+  CAVR_CACHE=/tmp/cache_ds job d-split-warm 40 $CAVR eval --preset $PR --episodes $EP --batch $EB --compile split --out "$W/d_split_warm"
+  ;;
 E)  # issue 24: benchmarks, in priority order
   CAVR_CACHE=/tmp/cache_e job e-cold 90 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/eval_cold"
   CAVR_CACHE=/tmp/cache_e job e-warm 40 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/eval_warm"

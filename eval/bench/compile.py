@@ -61,42 +61,17 @@ def equations_by_function(closed_jaxpr) -> collections.Counter:
 
 
 def split_compile(cfg, params, models, tasks, keys, threads: int) -> dict:
-    """The episode's five stages (`eval.bench.stages`, each `vmap`ped over the rooms) traced
-    and lowered one after the other, each from the previous stage's output shapes, then
+    """The episode's five stages (`eval.chained`, each `vmap`ped over the rooms) traced and
+    lowered one after the other, each from the earlier stages' output shapes, then
     XLA-compiled `threads` at a time: {trace_lower_s, compile_wall_s, total_s, stages: {name:
     {trace_s, lower_s, compile_s}}}. Tracing holds Python's lock, so only XLA's compiles
     overlap."""
-    import concurrent.futures
-
-    from eval.bench.stages import AXES, stage_functions
-
-    fns = {k: jax.jit(jax.vmap(f, in_axes=AXES[k])) for k, f in stage_functions(cfg).items()}
-    P, T, M, K = params, tasks, models, keys  # later stages get the earlier ones' shapes
-    lowered, per = {}, {}
-
-    def lower(name, *args):
-        t0 = time.perf_counter()
-        traced = fns[name].trace(*args)
-        t1 = time.perf_counter()
-        lowered[name] = traced.lower()
-        per[name] = {"trace_s": t1 - t0, "lower_s": time.perf_counter() - t1}
-        return traced.out_info
+    from eval.chained import compile_stages, lower_stages
 
     t0 = time.perf_counter()
-    ag = lower("walkthrough", P, T, M, K)
-    us, ag, drift, start = lower("unshuffle", P, T, M, K, ag)
-    ag = lower("plan", P, T, M, K, ag)
-    us = lower("rearrange", P, T, K, us, ag, drift)
-    lower("settle_metrics", P, T, us, start)
+    lowered, per = lower_stages(cfg, (params, tasks, models, keys))
     t1 = time.perf_counter()
-
-    def compile_one(name):
-        c0 = time.perf_counter()
-        lowered[name].compile()
-        per[name]["compile_s"] = time.perf_counter() - c0
-
-    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
-        list(pool.map(compile_one, list(lowered)))
+    compile_stages(lowered, threads, per)
     t2 = time.perf_counter()
     return {"threads": threads, "trace_lower_s": t1 - t0, "compile_wall_s": t2 - t1,
             "total_s": t2 - t0, "stages": per}

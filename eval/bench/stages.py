@@ -6,9 +6,9 @@
 The episode program (`eval.episode.run_episode`) is five stages run one after the other in one
 compiled program: the walkthrough, the unshuffle (closer-aligned retrace with the diff-cloud),
 the plan (DBSCAN, appearance features, matching), the rearrangement (the executor) and the
-settling with the metrics. Here each stage is its own compiled program (`vmap` over the
-batch's rooms, the same functions and keys as the episode), fed the previous stage's outputs,
-and timed apart: one untimed pass makes every stage's inputs, then R repetitions time each
+settling with the metrics. Here each stage is its own compiled program (`eval.chained`, what
+`cavr eval --compile split` runs: `vmap` over the batch's rooms, the same functions and keys
+as the episode), fed the earlier stages' outputs, and timed apart: one untimed pass makes every stage's inputs, then R repetitions time each
 stage over all batches (median). Beside the three stepping stages runs the environment alone
 for the same number of steps (render + step with a fixed cycle of actions, no agent) and the
 render alone (the stage's state turned each step, so nothing can be hoisted): a stage's time
@@ -28,50 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-STAGES = ("walkthrough", "unshuffle", "plan", "rearrange", "settle_metrics")
-# each stage's vmap axes: the rooms' axis of its arguments (None: shared by the batch)
-AXES = {"walkthrough": (None, 0, None, 0), "unshuffle": (None, 0, None, 0, 0),
-        "plan": (None, 0, None, 0, 0), "rearrange": (None, 0, 0, 0, 0, 0),
-        "settle_metrics": (None, 0, 0, 0)}
-
-
-def stage_functions(cfg):
-    """{stage: one room's function} of the episode program's stages, each taking the previous
-    stage's outputs (the keys split as `run_episode` splits them)."""
-    from cavr_jax import agent as AG
-    from eval import episode as EP
-
-    agent = cfg.make_agent()
-
-    def walkthrough(params, task, models, key):
-        key_walk, _ = jax.random.split(key)
-        nk = EP.noise_keys(params, key)
-        _, ag, _, _, _ = EP.walkthrough_stage(cfg, agent, params, task, key_walk, False,
-                                              nk.walk, AG.as_models(models))
-        return ag
-
-    def unshuffle(params, task, models, key, ag):
-        nk = EP.noise_keys(params, key)
-        us, ag, drift, start, _ = EP.unshuffle_stage(cfg, agent, params, task, ag, nk, key,
-                                                     False, AG.as_models(models))
-        return us, ag, drift, start
-
-    def plan(params, task, models, key, ag):
-        _, key_label = jax.random.split(key)
-        ag, _ = agent.plan(ag, params.agent(),
-                           EP.plan_inputs(cfg, params, task, AG.as_models(models), key_label))
-        return ag
-
-    def rearrange(params, task, key, us, ag, drift):
-        nk = EP.noise_keys(params, key)
-        us, ag, _ = EP.rearrange_stage(cfg, agent, params, task, us, ag, drift, nk, key)
-        return us
-
-    def settle_metrics(params, task, us, start):
-        return EP.settle_stage(cfg, task, us, start)[1]
-
-    return {"walkthrough": walkthrough, "unshuffle": unshuffle, "plan": plan,
-            "rearrange": rearrange, "settle_metrics": settle_metrics}
+from eval.chained import STAGES, chain, stage_programs
 
 
 def environment_functions(cfg):
@@ -144,24 +101,28 @@ def bench_stages(a) -> dict:
            "steps": {"walkthrough": cfg.walk_steps + 1, "unshuffle": cfg.unshuffle_steps + 1,
                      "rearrange": cfg.rearrange_steps, "settle": cfg.settle_steps},
            "stages": {}, "environment": {}}
-    batched = {k: jax.jit(jax.vmap(f, in_axes=AXES[k]))
-               for k, f in stage_functions(cfg).items()}
+    batched = stage_programs(cfg)
     tasks = [b[1] for b in host]
     keys = [b[2] for b in host]
     n = len(host)
-    runs = {}
+    runs, compiled, args = {}, {}, {k: [] for k in STAGES}
 
-    def stage(name, args):
-        c, times, outs = _timed(batched[name], args, a.reps)
-        runs[name] = {"compile_s": c, "median_s": statistics.median(times), "times_s": times}
-        return outs
+    def first_pass(name, *a_):  # compiles each stage at its first call, keeps its inputs
+        if name not in compiled:
+            t0 = time.perf_counter()
+            compiled[name] = batched[name].lower(*a_).compile()
+            runs[name] = {"compile_s": time.perf_counter() - t0}
+        args[name].append(a_)
+        return jax.block_until_ready(compiled[name](*a_))
 
-    ags = stage("walkthrough", [(params, tasks[i], models, keys[i]) for i in range(n)])
-    un = stage("unshuffle", [(params, tasks[i], models, keys[i], ags[i]) for i in range(n)])
-    planned = stage("plan", [(params, tasks[i], models, keys[i], un[i][1]) for i in range(n)])
-    us = stage("rearrange", [(params, tasks[i], keys[i], un[i][0], planned[i], un[i][2])
-                             for i in range(n)])
-    metrics = stage("settle_metrics", [(params, tasks[i], us[i], un[i][3]) for i in range(n)])
+    metrics = [chain(first_pass, params, tasks[i], models, keys[i]) for i in range(n)]
+    for name in STAGES:  # each stage over every batch, R times
+        times = []
+        for _ in range(a.reps):
+            t0 = time.perf_counter()
+            jax.block_until_ready([compiled[name](*x) for x in args[name]])
+            times.append(time.perf_counter() - t0)
+        runs[name].update(median_s=statistics.median(times), times_s=times)
     total = sum(r["median_s"] for r in runs.values())
     for name in STAGES:
         r = runs[name]

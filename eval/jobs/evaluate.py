@@ -80,10 +80,37 @@ def _model_paths(args, cfg) -> dict:
     return out
 
 
+def check_compile(args) -> None:
+    """`--compile split` (`eval.chained`): one device and an agent that acts; with --devices
+    unset it runs on one device."""
+    if getattr(args, "compile", "whole") != "split":
+        return
+    if args.devices not in (None, 1):
+        raise UsageError(f"--compile split runs on one device, got --devices {args.devices}; "
+                         "leave --devices out or use --compile whole.")
+    C.check_agent(args.agent)
+    if getattr(EP.EpisodeConfig(agent=args.agent).make_agent(), "passive", False):
+        raise UsageError(f"--compile split: --agent {args.agent} never acts, so its episode "
+                         "has no stages to split; use --compile whole.")
+    args.devices = 1
+
+
+def episode_runner(args, cfg, mesh):
+    """The program `cavr eval` runs: the whole episode program (on `mesh`: `per_device` when
+    it has several devices) or, with `--compile split`, its five stages (`eval.chained`),
+    compiled as many at a time as the host has cores, up to five."""
+    if getattr(args, "compile", "whole") == "split":
+        from eval.chained import STAGES, SplitProgram
+
+        return SplitProgram(cfg, threads=min(len(STAGES), os.cpu_count() or 1))
+    return sharding.on_mesh(EP.episode_program(cfg), mesh)  # no collectives
+
+
 def run(args) -> int:
+    check_compile(args)
     cfg, params, arrays, n, enc_cfg, models, mesh = prepare(args, "eval")
     part_dir = os.path.join(args.out, "partial")
-    program = sharding.on_mesh(EP.episode_program(cfg), mesh)  # no collectives
+    program = episode_runner(args, cfg, mesh)
     pidx, pcount = multihost.initialize_from_env()
     num_batches = len(batches_of(n, args.batch))
     timing = run_batches(program, params, arrays, n, args.batch, args.seed, models,
@@ -101,6 +128,7 @@ def run(args) -> int:
     metrics["eval/episodes_per_s"] = (timing["episodes_run"] / timing["run_s"]
                                       if timing["run_s"] > 0 else None)
     metrics["eval/compile_s"] = timing["compile_s"]
+    metrics["eval/compile"] = getattr(args, "compile", "whole")
     metrics["eval/device"] = str(jax.devices()[0].device_kind)
     metrics["eval/devices"] = int(mesh.devices.size)
     metrics["eval/encoder"] = None if enc_cfg is None else (args.encoder or "shipped default")
