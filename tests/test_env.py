@@ -140,7 +140,9 @@ def test_pickup_and_snap_drop_fix_a_moved_object(roomr_small, fns):
     p = step(v, A.PICKUP, now[i])
     assert bool(p.obs.action_success) and bool(p.obs.holding) and int(p.held) == i
     # a navigation-only step (the walkthrough's and the retrace's) refuses the same pickup and
-    # turns exactly as the full step does
+    # turns as the full step does (the same integers and poses; the two programs' derived
+    # float arrays may differ in the last bit: 1.5e-8 in one geom position with XLA's older
+    # CPU emitters, the suite's)
     nav_step = jax.jit(functools.partial(E.step, CFG, interactions=False))
     with pytest.raises(ValueError, match="needs an observed state"):
         nav_step(v.replace(obs=None, sim=None), A.ROTATE_LEFT, now[i])
@@ -149,7 +151,11 @@ def test_pickup_and_snap_drop_fix_a_moved_object(roomr_small, fns):
     np.testing.assert_array_equal(np.asarray(n.qpos), np.asarray(v.qpos))
     for a, b in zip(jax.tree.leaves(nav_step(v, A.ROTATE_LEFT, now[i])),
                     jax.tree.leaves(step(v, A.ROTATE_LEFT, now[i]))):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        a, b = np.asarray(a), np.asarray(b)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+        else:
+            np.testing.assert_array_equal(a, b)
     # held: scored at its pose in the hand (test_rules checks that pose)
     assert 0.0 < _energy(p)[i] and not bool(E.final_metric_states(CFG, p)["missing"][i])
     # a pose from which the goal place is visible: find it with the object shown at its goal

@@ -239,8 +239,8 @@ def _tables(state):
 
 
 def _edge_scene(s, observe, c, h, side, b, a):
-    """`s` with B at the table's `side` edge (0..3: +x, +y, -x, -y), its centre 0.3 of its
-    half width inside it, A (heavier) in the hand of an agent facing the edge whose hand is
+    """`s` with B at the table's `side` edge (0..3: +x, +y, -x, -y), its centre 0.15 of its
+    half width inside it (0.3 was marginal: a last-bit change in XLA's code flipped the tip), A (heavier) in the hand of an agent facing the edge whose hand is
     over B's overhanging half; None when something is in the hand's way."""
     half = np.asarray(s.task.fields["obj_half"])
     axis, sign = side % 2, 1.0 if side < 2 else -1.0
@@ -248,7 +248,7 @@ def _edge_scene(s, observe, c, h, side, b, a):
     edge = c[axis] + sign * h[axis]
     top = c[2] + h[2]
     qb = np.array([c[0], c[1], top + hb[2] + 0.001, 1, 0, 0, 0])
-    qb[axis] = edge - sign * 0.3 * hb[axis]
+    qb[axis] = edge - sign * 0.15 * hb[axis]
     q = s.qpos.at[LAY.obj_qpos[b] + np.arange(7)].set(jnp.asarray(qb, jnp.float32))
     hand = qb[:2].copy()
     hand[axis] = edge + sign * 0.5 * hb[axis]
