@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from eval.chained import STAGES, chain, stage_programs
+from eval.chained import STAGES, chain, compile_stages, lower_stages
 
 
 def environment_functions(cfg):
@@ -101,17 +101,16 @@ def bench_stages(a) -> dict:
            "steps": {"walkthrough": cfg.walk_steps + 1, "unshuffle": cfg.unshuffle_steps + 1,
                      "rearrange": cfg.rearrange_steps, "settle": cfg.settle_steps},
            "stages": {}, "environment": {}}
-    batched = stage_programs(cfg)
     tasks = [b[1] for b in host]
     keys = [b[2] for b in host]
     n = len(host)
-    runs, compiled, args = {}, {}, {k: [] for k in STAGES}
+    # compiled the way `cavr eval --compile split` compiles them (one at a time here)
+    lowered, per = lower_stages(cfg, (params, tasks[0], models, keys[0]))
+    compiled = compile_stages(lowered, 1, per)
+    runs = {k: {"compile_s": sum(per[k].values())} for k in STAGES}
+    args = {k: [] for k in STAGES}
 
-    def first_pass(name, *a_):  # compiles each stage at its first call, keeps its inputs
-        if name not in compiled:
-            t0 = time.perf_counter()
-            compiled[name] = batched[name].lower(*a_).compile()
-            runs[name] = {"compile_s": time.perf_counter() - t0}
+    def first_pass(name, *a_):  # runs each stage, keeps its inputs for the timed passes
         args[name].append(a_)
         return jax.block_until_ready(compiled[name](*a_))
 
