@@ -101,10 +101,16 @@ def bench_stages(a) -> dict:
            "steps": {"walkthrough": cfg.walk_steps + 1, "unshuffle": cfg.unshuffle_steps + 1,
                      "rearrange": cfg.rearrange_steps, "settle": cfg.settle_steps},
            "stages": {}, "environment": {}}
-    tasks = [b[1] for b in host]
-    keys = [b[2] for b in host]
+    from eval.scale import sharding
+
+    # the inputs on one device as `cavr eval` places them, and the stages compiled the way
+    # `cavr eval --compile split` compiles them (one at a time here): the same programs
+    place = sharding.placer(sharding.rooms_mesh(1))
+    placed = [place((params, b[1], models, b[2])) for b in host]
+    params, models = placed[0][0], placed[0][2]
+    tasks = [p[1] for p in placed]
+    keys = [p[3] for p in placed]
     n = len(host)
-    # compiled the way `cavr eval --compile split` compiles them (one at a time here)
     lowered, per = lower_stages(cfg, (params, tasks[0], models, keys[0]))
     compiled = compile_stages(lowered, 1, per)
     runs = {k: {"compile_s": sum(per[k].values())} for k in STAGES}
