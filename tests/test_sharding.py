@@ -304,8 +304,8 @@ def test_bench_stages_chains_to_the_evaluated_episodes(tmp_path, capsys, tiny_ru
 def test_split_compile_eval_gives_the_whole_programs_rows(tmp_path, capsys, tiny_runs):
     """`cavr eval --compile split` runs the five stage programs (`eval.chained`) and writes
     the rows of the whole program's 4-room evaluation, to the byte; its bad input is one
-    sentence. (The stages test's programs are not in XLA's cache for it: `cavr eval` places
-    its inputs on a one-device mesh, whose sharding the lowered programs carry.)"""
+    sentence. (The stages test above compiled these same programs in this process: `cavr
+    bench stages` places its inputs on one device as `cavr eval` does.)"""
     from eval.cli.main import main
 
     d1, _ = tiny_runs
