@@ -171,6 +171,13 @@ class Params(NamedTuple):
         return sensors.SensorNoise(*(getattr(self, k) for k in sensors.NOISE_NAMES))
 
 
+def never_acts(agent: str) -> bool:
+    """Whether the registered agent `agent` declares it never acts (`passive`, the `null`
+    agent): its episode has no stages."""
+    return agent in AGENTS and bool(getattr(EpisodeConfig(agent=agent).make_agent(), "passive",
+                                            False))
+
+
 def default_params() -> Params:
     return Params(label_noise=jnp.float32(0.0), **AG.default_params()._asdict(),
                   **sensors.no_noise()._asdict())

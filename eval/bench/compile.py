@@ -7,9 +7,9 @@ made them (nested scans and conds included), the measure that guided the cuts li
 the README's performance section. With the compile cache on (the default), a program
 compiled before on this machine loads from disk; `CAVR_JIT_CACHE=0` measures a cold compile.
 With `--stages-threads N` the same run also compiles the episode's five stages as separate
-programs (`cavr bench stages`' functions), N of XLA's compiles at a time, and records how long
-that takes against the whole program: what splitting the program would save on a machine with
-several cores.
+programs (`eval.chained`, what `cavr eval --compile split` runs), N of XLA's compiles at a
+time, and records how long that takes against the whole program: what splitting the program
+saves on a machine with several cores.
 """
 
 from __future__ import annotations

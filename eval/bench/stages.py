@@ -8,8 +8,8 @@ compiled program: the walkthrough, the unshuffle (closer-aligned retrace with th
 the plan (DBSCAN, appearance features, matching), the rearrangement (the executor) and the
 settling with the metrics. Here each stage is its own compiled program (`eval.chained`, what
 `cavr eval --compile split` runs: `vmap` over the batch's rooms, the same functions and keys
-as the episode), fed the earlier stages' outputs, and timed apart: one untimed pass makes every stage's inputs, then R repetitions time each
-stage over all batches (median). Beside the three stepping stages runs the environment alone
+as the episode), fed the earlier stages' outputs, and timed apart: one untimed pass makes
+every stage's inputs, then R repetitions time each stage over all batches (median). Beside the three stepping stages runs the environment alone
 for the same number of steps (render + step with a fixed cycle of actions, no agent) and the
 render alone (the stage's state turned each step, so nothing can be hoisted): a stage's time
 minus its environment's is the agent's share. The whole episode program is timed in the same
@@ -90,8 +90,7 @@ def bench_stages(a) -> dict:
 
     from eval.errors import UsageError
 
-    if a.agent in EP.AGENTS and getattr(EP.EpisodeConfig(agent=a.agent).make_agent(),
-                                        "passive", False):
+    if EP.never_acts(a.agent):
         raise UsageError(f"--agent {a.agent} never acts: its episode has no stages to time.")
     cfg, params, params_over, models, host = setup(a)
     dev = jax.devices()[0]

@@ -89,7 +89,7 @@ def check_compile(args) -> None:
         raise UsageError(f"--compile split runs on one device, got --devices {args.devices}; "
                          "leave --devices out or use --compile whole.")
     C.check_agent(args.agent)
-    if getattr(EP.EpisodeConfig(agent=args.agent).make_agent(), "passive", False):
+    if EP.never_acts(args.agent):
         raise UsageError(f"--compile split: --agent {args.agent} never acts, so its episode "
                          "has no stages to split; use --compile whole.")
     args.devices = 1
