@@ -10,6 +10,14 @@ device, and the five are compiled at the same time. On one H100's 16-core host t
 program's (session 23's H100: the stages' sum 1.6% under it); on two cores it does not pay
 (docs/PERFORMANCE.md, "Compile"). `chain` is the one place that says which stage's outputs
 feed which: `cavr eval`, the stage benchmark and the compile benchmark all run it.
+
+With the program cache on (`eval.jobs.program_cache`), `SplitProgram.compile_cached` keeps
+each stage's lowered form on disk as the whole program's is kept, so that a warm run neither
+traces nor lowers: each stage is exported as a function of flat leaves whose outputs are
+plain tuples and dicts (`plain`: `jax.export` serializes no custom pytree nodes), keyed by
+the stage, the config and the episode's inputs (the stages' intermediate shapes follow from
+those), and on a warm run the five exported programs are chained through their own output
+shapes.
 """
 
 from __future__ import annotations
@@ -19,6 +27,8 @@ import functools
 import time
 
 import jax
+
+from eval.jobs import program_cache as PC
 
 STAGES = ("walkthrough", "unshuffle", "plan", "rearrange", "settle_metrics")
 # each stage's vmap axes: the rooms' axis of its arguments (None: shared by the batch)
@@ -134,6 +144,94 @@ class SplitProgram:
 
     def lower(self, *inputs):
         return _Lowered(self.cfg, self.threads, inputs)
+
+    def compile_cached(self, inputs: tuple):
+        """`(compiled, how)` as `eval.jobs.program_cache.compile_cached` gives them: the five
+        stages' exported forms loaded from the program cache ("loaded": nothing traced) or
+        traced, lowered and kept there ("exported"), then compiled `threads` at a time; None
+        (the ordinary `lower().compile()`) where the cache is off, the inputs span several
+        devices or anything fails."""
+        if not PC.cache_enabled() or not PC.single_device(jax.tree.leaves(inputs)):
+            return self.lower(*inputs).compile(), None
+        try:
+            paths = {s: PC.program_path(("episode_stage", s, self.cfg), inputs) for s in STAGES}
+        except PC.Uncacheable as err:
+            PC.note(f"not kept: {err}")
+            return self.lower(*inputs).compile(), None
+        exported, how = {s: PC.load_exported(p) for s, p in paths.items()}, "loaded"
+        if any(e is None for e in exported.values()):
+            try:
+                exported = export_stages(self.cfg, inputs)
+            except Exception as err:  # noqa: BLE001 - not exportable: the ordinary way
+                PC.note(f"stages not exported: {type(err).__name__}: {str(err)[:300]}")
+                return self.lower(*inputs).compile(), None
+            kept = [PC.save_exported(paths[s], exported[s]) for s in STAGES]
+            how = "exported" if all(k == "exported" for k in kept) else "exported, not kept"
+        try:
+            compiled = compile_stages(lower_exported(exported, inputs), self.threads)
+        except Exception as err:  # noqa: BLE001 - whatever went wrong: the ordinary way
+            PC.note(f"the exported stages did not compile: {type(err).__name__}: {str(err)[:300]}")
+            for p in paths.values():
+                p.unlink(missing_ok=True)
+            return self.lower(*inputs).compile(), None
+        return (lambda *xs: chain(lambda name, *args: compiled[name](*jax.tree.leaves(args)),
+                                  *xs)), how
+
+
+def plain(tree):
+    """`tree` with every node other than a dict, a plain tuple or list and None replaced by
+    the tuple of its leaves: the same leaves in the same order, in a structure `jax.export`
+    can serialize."""
+    if isinstance(tree, dict):
+        return {k: plain(v) for k, v in tree.items()}
+    if type(tree) in (tuple, list):
+        return type(tree)(plain(v) for v in tree)
+    if tree is None or jax.tree.structure(tree).num_nodes == 1:
+        return tree
+    return tuple(jax.tree.leaves(tree))
+
+
+def _shapes(avals) -> list:
+    return [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
+
+
+def export_stages(cfg, inputs) -> dict:
+    """{stage: jax.export.Exported}: each stage (vmapped over the rooms) exported as a function
+    of its arguments' flat leaves returning `plain` outputs, one after the other, each from the
+    earlier stages' output shapes."""
+    fns = {k: jax.vmap(f, in_axes=AXES[k]) for k, f in stage_functions(cfg).items()}
+    exported = {}
+
+    def call(name, *args):
+        leaves, treedef = jax.tree.flatten(args)
+        out_tree = []
+
+        def flat(*xs):
+            out = fns[name](*jax.tree.unflatten(treedef, xs))
+            out_tree.append(jax.tree.structure(out))
+            return plain(out)
+
+        t0 = time.perf_counter()
+        exported[name] = PC.export_flat(flat, leaves)
+        PC.note(f"stage {name} exported in {time.perf_counter() - t0:.1f} s")
+        return jax.tree.unflatten(out_tree[0], _shapes(exported[name].out_avals))
+
+    chain(call, *inputs)
+    return exported
+
+
+def lower_exported(exported: dict, inputs) -> dict:
+    """{stage: lowered}: the exported stages lowered (no tracing of the agent or the
+    simulator), each from the earlier ones' output shapes."""
+    lowered = {}
+
+    def call(name, *args):
+        e = exported[name]
+        lowered[name] = jax.jit(e.call).lower(*jax.tree.leaves(args))
+        return jax.tree.unflatten(e.out_tree, _shapes(e.out_avals))
+
+    chain(call, *inputs)
+    return lowered
 
 
 class _Lowered:

@@ -15,13 +15,16 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 from cli_helpers import TINY as TINY_STAGES
 from cli_helpers import cli_many, read_csv
 
 from eval import episode as EP
 from eval import results as R
+from eval.chained import STAGES
 from eval.errors import UsageError
+from eval.jobs import program_cache as PC
 from eval.scale import multihost
 
 TINY = ("--episodes", "4", "--batch", "4", *TINY_STAGES)
@@ -260,7 +263,6 @@ def test_bench_stages_chains_to_the_evaluated_episodes(tmp_path, capsys, tiny_ru
     """`cavr bench stages` times the episode's five stages as separate programs; chained, they
     give the 4-room evaluation's episodes (the whole program, `--skip-whole` here, is that
     evaluation's)."""
-    from eval.bench.stages import STAGES
     from eval.cli.main import main
 
     d1, _ = tiny_runs
@@ -309,13 +311,20 @@ def test_split_compile_eval_gives_the_whole_programs_rows(tmp_path, capsys, tiny
     from eval.cli.main import main
 
     d1, _ = tiny_runs
+    programs = PC.programs_dir()
+    before = set(programs.iterdir()) if programs.is_dir() else set()
     out = tmp_path / "split"
     assert main(["eval", *TINY, "--compile", "split", "--out", str(out)]) == 0
     assert (out / "episodes.csv").read_text() == (d1 / "episodes.csv").read_text()
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["eval/compile"] == "split" and metrics["eval/devices"] == 1
     assert json.loads((d1 / "metrics.json").read_text())["eval/compile"] == "whole"
+    assert len(set(programs.iterdir()) - before) == len(STAGES)  # each stage's lowered form
     capsys.readouterr()
+    # warm: the five lowered stages come from the program cache, nothing is traced
+    assert main(["eval", *TINY, "--compile", "split", "--out", str(tmp_path / "warm")]) == 0
+    assert "the lowered program from the program cache: not traced" in capsys.readouterr().err
+    assert (tmp_path / "warm" / "episodes.csv").read_text() == (d1 / "episodes.csv").read_text()
     for args, needle in ((("--devices", "4"), "--compile split runs on one device, got "
                           "--devices 4"),
                          (("--agent", "null"), "--agent null never acts")):
@@ -324,6 +333,25 @@ def test_split_compile_eval_gives_the_whole_programs_rows(tmp_path, capsys, tiny
         err = capsys.readouterr().err.strip()
         assert err.startswith("cavr eval: ") and needle in err and "\n" not in err
         assert not (tmp_path / "bad").exists()  # refused before the run folder is claimed
+
+
+def test_compile_auto_splits_on_a_many_core_gpu_host_only():
+    """`--compile auto` (the default) resolves to split on a GPU host with 8 or more cores, one
+    device and an agent that acts; to whole otherwise; `whole` and `split` stay as given."""
+    from types import SimpleNamespace
+
+    from eval.jobs.evaluate import resolve_compile
+
+    one, four = SimpleNamespace(devices=np.zeros(1)), SimpleNamespace(devices=np.zeros(4))
+    auto = SimpleNamespace(compile="auto", agent="cavr")
+    assert resolve_compile(auto, one, "gpu", 16) == "split"
+    assert resolve_compile(auto, one, "gpu", 8) == "split"
+    assert resolve_compile(auto, one, "gpu", 7) == "whole"
+    assert resolve_compile(auto, one, "cpu", 64) == "whole"
+    assert resolve_compile(auto, four, "gpu", 16) == "whole"
+    assert resolve_compile(SimpleNamespace(compile="auto", agent="null"), one, "gpu", 16) == "whole"
+    assert resolve_compile(SimpleNamespace(compile="whole", agent="cavr"), one, "gpu", 16) == "whole"
+    assert resolve_compile(SimpleNamespace(compile="split", agent="cavr"), one, "cpu", 2) == "split"
 
 
 def test_host_batches_partition():

@@ -11,7 +11,8 @@
 # PHASE=E SKIP="e-cold e-warm stages render128 step64 compile" (sweep13, render64), then B
 # with NB=1000. Session 24 ran those and B's first five jobs; next: PHASE=B NB=1000
 # SKIP="b-bench b-cavr b-oracle b-coverage b-category" (the rest of B), then PHASE=C.
-# Session 25 ran those (on an H100). Next: PHASE=D (the split eval, cold and warm).
+# Session 25 ran those (on an H100). Session 26 ran D and T (on an H100); then D again with
+# the split's stages in the program cache and the default `--compile auto`.
 # Phases: D (`cavr eval --compile split` against the whole program, cold and warm), T (T1 and T2 side by side: PAR jobs at a time compile on the host while
 # $CAVR_DEVICE_LOCK lets one at a time run on the GPU, eval.jobs.runner.take_device_turn),
 # FT (both levels' 77K encoders, the pick of the shipped one, then T1 in the same call),
@@ -116,10 +117,12 @@ case "$PHASE" in
 D)  # issue 24, item 3: `cavr eval --compile split` (eval.chained) against the whole program,
   # cold (a fresh cache each) and then warm, the 1000 roomr test episodes at the full preset;
   # one job at a time, nothing else on the host (the split's gain is its compiles' overlap)
-  CAVR_CACHE=/tmp/cache_dw job d-whole-cold 90 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/d_whole_cold"
+  CAVR_CACHE=/tmp/cache_dw job d-whole-cold 90 $CAVR eval --preset $PR --episodes $EP --batch $EB --compile whole --out "$W/d_whole_cold"
   CAVR_CACHE=/tmp/cache_ds job d-split-cold 60 $CAVR eval --preset $PR --episodes $EP --batch $EB --compile split --out "$W/d_split_cold"
-  CAVR_CACHE=/tmp/cache_dw job d-whole-warm 40 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/d_whole_warm"
-  CAVR_CACHE=/tmp/cache_ds job d-split-warm 40 $CAVR eval --preset $PR --episodes $EP --batch $EB --compile split --out "$W/d_split_warm"
+  CAVR_CACHE=/tmp/cache_dw job d-whole-warm 40 $CAVR eval --preset $PR --episodes $EP --batch $EB --compile whole --out "$W/d_whole_warm"
+  # session 26: the split keeps its lowered stages in the program cache; the default (auto)
+  # resolves to split on a GPU host with 8 or more cores: its warm run, in the split's cache
+  CAVR_CACHE=/tmp/cache_ds job d-auto-warm 40 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/d_auto_warm"
   ;;
 E)  # issue 24: benchmarks, in priority order
   CAVR_CACHE=/tmp/cache_e job e-cold 90 $CAVR eval --preset $PR --episodes $EP --batch $EB --out "$W/eval_cold"

@@ -101,10 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="evaluate an agent on a split (RoomR metrics)")
     _add_eval_args(e, "runs/eval")
-    e.add_argument("--compile", default="whole", choices=("whole", "split"),
-                   help="whole (default: one XLA program) or split (its five stages, compiled "
-                   "at the same time: a shorter cold compile on a host with many cores, the "
-                   "same results; one device)")
+    e.add_argument("--compile", default="auto", choices=("auto", "whole", "split"),
+                   help="whole (one XLA program) or split (its five stages, compiled at the "
+                   "same time: a shorter cold compile on a host with many cores, the same "
+                   "results; one device); auto (default): split on a GPU host with 8 or "
+                   "more cores and one device, whole otherwise")
     _leaf(e, "eval.jobs.evaluate:run")
 
     w = sub.add_parser("sweep", help="one traced agent parameter over several values, as one "

@@ -95,11 +95,30 @@ def check_compile(args) -> None:
     args.devices = 1
 
 
+SPLIT_MIN_CORES = 8  # the split compiles its stages side by side: it pays with many cores
+
+
+def resolve_compile(args, mesh, platform: str | None = None, cores: int | None = None) -> str:
+    """`--compile auto` (the default): `split` on a GPU (or other accelerator) host with
+    `SPLIT_MIN_CORES` or more cores, one device and an agent that acts; `whole` otherwise
+    (on one H100's 16-core host the split compiled cold in 29.7 s against 65.0 s and warm in
+    about as long as the whole program; on two CPU cores it compiles slower)."""
+    how = getattr(args, "compile", "whole")
+    if how != "auto":
+        return how
+    platform = jax.devices()[0].platform if platform is None else platform
+    cores = (os.cpu_count() or 1) if cores is None else cores
+    split = (platform != "cpu" and cores >= SPLIT_MIN_CORES and mesh.devices.size == 1
+             and not EP.never_acts(args.agent))
+    return "split" if split else "whole"
+
+
 def episode_runner(args, cfg, mesh):
     """The program `cavr eval` runs: the whole episode program (on `mesh`: `per_device` when
-    it has several devices) or, with `--compile split`, its five stages (`eval.chained`),
-    compiled as many at a time as the host has cores, up to five."""
-    if getattr(args, "compile", "whole") == "split":
+    it has several devices) or, with `--compile split` (or `auto` where it resolves so), its
+    five stages (`eval.chained`), compiled as many at a time as the host has cores, up to
+    five."""
+    if resolve_compile(args, mesh) == "split":
         from eval.chained import STAGES, SplitProgram
 
         return SplitProgram(cfg, threads=min(len(STAGES), os.cpu_count() or 1))
@@ -128,7 +147,7 @@ def run(args) -> int:
     metrics["eval/episodes_per_s"] = (timing["episodes_run"] / timing["run_s"]
                                       if timing["run_s"] > 0 else None)
     metrics["eval/compile_s"] = timing["compile_s"]
-    metrics["eval/compile"] = getattr(args, "compile", "whole")
+    metrics["eval/compile"] = resolve_compile(args, mesh)
     metrics["eval/device"] = str(jax.devices()[0].device_kind)
     metrics["eval/devices"] = int(mesh.devices.size)
     metrics["eval/encoder"] = None if enc_cfg is None else (args.encoder or "shipped default")

@@ -121,7 +121,8 @@ def _jaxlib_version() -> str:
         return ""
 
 
-def _single_device(leaves) -> bool:
+def single_device(leaves) -> bool:
+    """Whether every leaf is a `jax.Array` on one and the same single device."""
     devices = set()
     for x in leaves:
         if not isinstance(x, jax.Array) or len(x.sharding.device_set) != 1:
@@ -130,12 +131,42 @@ def _single_device(leaves) -> bool:
     return len(devices) <= 1
 
 
-def _export(program: Callable, treedef, leaves):
-    def flat(*xs):
-        return program(*jax.tree.unflatten(treedef, xs))
+def program_path(program_id: tuple, inputs: tuple) -> Path:
+    """Where the exported program of `program_id` for `inputs` is kept (Uncacheable when the
+    inputs' static data has no stable description)."""
+    return programs_dir() / (program_key(program_id, inputs) + ".jaxexport")
 
+
+def export_flat(flat: Callable, leaves) -> jax.export.Exported:
+    """`jax.export` of `flat(*leaves)` (leaves: arrays or `jax.ShapeDtypeStruct`s), with the
+    Pallas custom calls allowed."""
     checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in ALLOWED_CUSTOM_CALLS]
     return jax.export.export(jax.jit(flat), disabled_checks=checks)(*leaves)
+
+
+def load_exported(path: Path):
+    """The exported program kept at `path`, or None (absent, damaged or foreign)."""
+    if not path.is_file():
+        return None
+    try:
+        return jax.export.deserialize(bytearray(path.read_bytes()))
+    except Exception:  # noqa: BLE001 - a damaged or foreign file: export again
+        return None
+
+
+def save_exported(path: Path, exported) -> str:
+    """Serializes `exported` to `path` (atomically): "exported", or "exported, not kept" when
+    the cache cannot be written (used this once)."""
+    t0 = time.perf_counter()
+    blob = exported.serialize()
+    note(f"serialized in {time.perf_counter() - t0:.1f} s")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(str(path), bytes(blob))
+    except OSError as err:  # a read-only cache: used this once, not kept
+        note(f"not written: {err}")
+        return "exported, not kept"
+    return "exported"
 
 
 def compile_cached(program: Callable, inputs: tuple, program_id: tuple | None):
@@ -144,44 +175,31 @@ def compile_cached(program: Callable, inputs: tuple, program_id: tuple | None):
     None (not cacheable here: compiled the ordinary way). Only `program_id` and `inputs`
     enter the key (`program_key`), so `program` must be the factory's own for that id."""
     leaves, treedef = jax.tree.flatten(inputs)
-    if program_id is None or not cache_enabled() or not _single_device(leaves):
+    if program_id is None or not cache_enabled() or not single_device(leaves):
         return program.lower(*inputs).compile(), None
     try:
-        path = programs_dir() / (program_key(program_id, inputs) + ".jaxexport")
+        path = program_path(program_id, inputs)
     except Uncacheable as err:
-        _note(f"not kept: {err}")
+        note(f"not kept: {err}")
         return program.lower(*inputs).compile(), None
-    exported, how = None, "loaded"
-    if path.is_file():
-        try:
-            exported = jax.export.deserialize(bytearray(path.read_bytes()))
-        except Exception:  # noqa: BLE001 - a damaged or foreign file: export again
-            exported = None
-    t0 = time.perf_counter()
+    exported, how = load_exported(path), "loaded"
     if exported is None:
         try:
-            exported = _export(program, treedef, leaves)
-            t1 = time.perf_counter()
-            blob = exported.serialize()
-            _note(f"exported in {t1 - t0:.1f} s, serialized in {time.perf_counter() - t1:.1f} s")
+            t0 = time.perf_counter()
+            exported = export_flat(lambda *xs: program(*jax.tree.unflatten(treedef, xs)), leaves)
+            note(f"exported in {time.perf_counter() - t0:.1f} s")
+            how = save_exported(path, exported)
         except Exception as err:  # noqa: BLE001 - not exportable (a custom call?): as before
-            _note(f"not exported: {type(err).__name__}: {str(err)[:300]}")
+            note(f"not exported: {type(err).__name__}: {str(err)[:300]}")
             return program.lower(*inputs).compile(), None
-        how = "exported"
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_bytes_atomic(str(path), bytes(blob))
-        except OSError as err:  # a read-only cache: used this once, not kept
-            _note(f"not written: {err}")
-            how = "exported, not kept"
     try:
         t0 = time.perf_counter()
         lowered = jax.jit(exported.call).lower(*leaves)
         t1 = time.perf_counter()
         compiled = lowered.compile()
-        _note(f"{how}: lowered in {t1 - t0:.1f} s, compiled in {time.perf_counter() - t1:.1f} s")
+        note(f"{how}: lowered in {t1 - t0:.1f} s, compiled in {time.perf_counter() - t1:.1f} s")
     except Exception as err:  # noqa: BLE001 - whatever went wrong: the ordinary way
-        _note(f"the exported program did not compile: {type(err).__name__}: {str(err)[:300]}")
+        note(f"the exported program did not compile: {type(err).__name__}: {str(err)[:300]}")
         path.unlink(missing_ok=True)
         return program.lower(*inputs).compile(), None
     return (lambda *args: compiled(*jax.tree.leaves(args))), how
@@ -200,7 +218,7 @@ def programs_dir() -> Path:
     return Path(str(jax.config.jax_compilation_cache_dir).rstrip("/\\") + "-programs")
 
 
-def _note(text: str) -> None:
+def note(text: str) -> None:
     """A line on stderr when `CAVR_PROGRAM_CACHE=debug` says why a program was not kept."""
     if os.environ.get("CAVR_PROGRAM_CACHE") == "debug":
         print(f"program cache: {text}", file=sys.stderr)

@@ -68,7 +68,8 @@ def _compile(program, inputs, desc: str, program_id: tuple | None = None):
     compile takes tens of seconds on a CPU) and how long it took, and whether it came from
     JAX's persistent compilation cache (`eval.cli.main.enable_compile_cache`). With a
     `program_id` the lowered program is kept on disk too (`eval.jobs.program_cache`), so a
-    warm run neither traces nor lowers it."""
+    warm run neither traces nor lowers it; a program with its own `compile_cached(inputs)`
+    (`eval.chained.SplitProgram`, the five stages) keeps its lowered stages itself."""
     cache = bool(jax.config.jax_compilation_cache_dir)
     note = ("slow the first time on this machine with these settings; cached afterwards"
             if cache else "the compilation cache is off: slow every time")
@@ -82,7 +83,8 @@ def _compile(program, inputs, desc: str, program_id: tuple | None = None):
     jax.monitoring.register_event_listener(listen)
     t0 = time.perf_counter()
     try:
-        compiled, lowered = compile_cached(program, inputs, program_id)
+        compiled, lowered = (program.compile_cached(inputs) if hasattr(program, "compile_cached")
+                             else compile_cached(program, inputs, program_id))
     finally:
         jax.monitoring.unregister_event_listener(listen)
     how = "loaded from the compilation cache" if hits else "compiled"
