@@ -101,8 +101,8 @@ SPLIT_MIN_CORES = 8  # the split compiles its stages side by side: it pays with 
 def resolve_compile(args, mesh, platform: str | None = None, cores: int | None = None) -> str:
     """`--compile auto` (the default): `split` on a GPU (or other accelerator) host with
     `SPLIT_MIN_CORES` or more cores, one device and an agent that acts; `whole` otherwise
-    (on one H100's 16-core host the split compiled cold in 29.7 s against 65.0 s and warm in
-    about as long as the whole program; on two CPU cores it compiles slower)."""
+    (on one H100's 16-core host the split compiled cold in 38-47 s against 58-72 s and warm
+    in 2.1 s against 4.4 s, session 26; on two CPU cores it compiles slower)."""
     how = getattr(args, "compile", "whole")
     if how != "auto":
         return how
