@@ -168,7 +168,12 @@ class SplitProgram:
             kept = [PC.save_exported(paths[s], exported[s]) for s in STAGES]
             how = "exported" if all(k == "exported" for k in kept) else "exported, not kept"
         try:
-            compiled = compile_stages(lower_exported(exported, inputs), self.threads)
+            t0 = time.perf_counter()
+            lowered = lower_exported(exported, inputs)
+            t1 = time.perf_counter()
+            compiled = compile_stages(lowered, self.threads)
+            PC.note(f"stages {how}: lowered in {t1 - t0:.1f} s, compiled in "
+                    f"{time.perf_counter() - t1:.1f} s ({self.threads} at a time)")
         except Exception as err:  # noqa: BLE001 - whatever went wrong: the ordinary way
             PC.note(f"the exported stages did not compile: {type(err).__name__}: {str(err)[:300]}")
             for p in paths.values():

@@ -119,3 +119,32 @@ def test_own_program_id_names_only_the_factorys_own_program():
     cfg = Scale(2.0)
     assert PC.own_program_id(factory(cfg), factory, cfg) == ("factory", cfg)
     assert PC.own_program_id(jax.jit(factory(cfg)), factory, cfg) is None  # a wrapper
+
+
+def test_plain_keeps_the_leaves_in_order_in_a_serializable_structure():
+    """`eval.chained.plain`: custom nodes (a NamedTuple, a registered class) become the tuple
+    of their leaves, dicts, tuples, lists and None stay; the leaves and their order are the
+    tree's, and `jax.export` serializes a function returning it (the split's stage outputs)."""
+    from typing import NamedTuple
+
+    from eval.chained import plain
+
+    class Pair(NamedTuple):
+        a: jax.Array
+        b: jax.Array
+
+    tree = ({"z": Pair(jnp.ones(2), jnp.zeros(3)), "a": None},
+            [Model(jnp.arange(4.0), np.arange(2)), jnp.float32(5.0)])
+    out = plain(tree)
+    assert type(out[0]) is dict and out[0]["a"] is None and type(out[1]) is list
+    assert type(out[0]["z"]) is tuple and type(out[1][0]) is tuple
+    assert all(x is y for x, y in zip(jax.tree.leaves(out), jax.tree.leaves(tree)))
+    assert len(jax.tree.leaves(out)) == len(jax.tree.leaves(tree)) == 4
+    leaves = jax.tree.leaves(tree)
+    exp = PC.export_flat(lambda *xs: plain(jax.tree.unflatten(jax.tree.structure(tree), xs)),
+                         leaves)
+    back = jax.export.deserialize(bytearray(exp.serialize()))
+    got = back.call(*leaves)
+    assert jax.tree.structure(got) == jax.tree.structure(out)
+    for x, y in zip(jax.tree.leaves(got), leaves):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
