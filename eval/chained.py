@@ -88,10 +88,15 @@ def chain(call, params, tasks, models, keys) -> dict:
     return {**walk, **unsh, **planned, **rearr, **final}  # `run_episode`'s order: later keys win
 
 
+def vmapped_stages(cfg) -> dict:
+    """{stage: vmap(stage over the rooms)} for `cfg` (an `EpisodeConfig`)."""
+    return {k: jax.vmap(f, in_axes=AXES[k]) for k, f in stage_functions(cfg).items()}
+
+
 @functools.lru_cache(maxsize=None)
 def stage_programs(cfg) -> dict:
-    """{stage: jit(vmap(stage over the rooms))} for `cfg` (an `EpisodeConfig`)."""
-    return {k: jax.jit(jax.vmap(f, in_axes=AXES[k])) for k, f in stage_functions(cfg).items()}
+    """{stage: jit(vmap(stage over the rooms))} for `cfg`."""
+    return {k: jax.jit(f) for k, f in vmapped_stages(cfg).items()}
 
 
 def lower_stages(cfg, inputs) -> tuple[dict, dict]:
@@ -158,15 +163,11 @@ class SplitProgram:
         except PC.Uncacheable as err:
             PC.note(f"not kept: {err}")
             return self.lower(*inputs).compile(), None
-        exported, how = {s: PC.load_exported(p) for s, p in paths.items()}, "loaded"
-        if any(e is None for e in exported.values()):
-            try:
-                exported = export_stages(self.cfg, inputs)
-            except Exception as err:  # noqa: BLE001 - not exportable: the ordinary way
-                PC.note(f"stages not exported: {type(err).__name__}: {str(err)[:300]}")
-                return self.lower(*inputs).compile(), None
-            kept = [PC.save_exported(paths[s], exported[s]) for s in STAGES]
-            how = "exported" if all(k == "exported" for k in kept) else "exported, not kept"
+        try:
+            exported, how = PC.load_or_export(paths, lambda: export_stages(self.cfg, inputs))
+        except Exception as err:  # noqa: BLE001 - not exportable: the ordinary way
+            PC.note(f"stages not exported: {type(err).__name__}: {str(err)[:300]}")
+            return self.lower(*inputs).compile(), None
         try:
             t0 = time.perf_counter()
             lowered = lower_exported(exported, inputs)
@@ -204,7 +205,7 @@ def export_stages(cfg, inputs) -> dict:
     """{stage: jax.export.Exported}: each stage (vmapped over the rooms) exported as a function
     of its arguments' flat leaves returning `plain` outputs, one after the other, each from the
     earlier stages' output shapes."""
-    fns = {k: jax.vmap(f, in_axes=AXES[k]) for k, f in stage_functions(cfg).items()}
+    fns = vmapped_stages(cfg)
     exported = {}
 
     def call(name, *args):

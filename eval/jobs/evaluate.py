@@ -113,12 +113,11 @@ def resolve_compile(args, mesh, platform: str | None = None, cores: int | None =
     return "split" if split else "whole"
 
 
-def episode_runner(args, cfg, mesh):
+def episode_runner(how: str, cfg, mesh):
     """The program `cavr eval` runs: the whole episode program (on `mesh`: `per_device` when
-    it has several devices) or, with `--compile split` (or `auto` where it resolves so), its
-    five stages (`eval.chained`), compiled as many at a time as the host has cores, up to
-    five."""
-    if resolve_compile(args, mesh) == "split":
+    it has several devices) or, where `how` (`resolve_compile`'s) is split, its five stages
+    (`eval.chained`), compiled as many at a time as the host has cores, up to five."""
+    if how == "split":
         from eval.chained import STAGES, SplitProgram
 
         return SplitProgram(cfg, threads=min(len(STAGES), os.cpu_count() or 1))
@@ -129,7 +128,8 @@ def run(args) -> int:
     check_compile(args)
     cfg, params, arrays, n, enc_cfg, models, mesh = prepare(args, "eval")
     part_dir = os.path.join(args.out, "partial")
-    program = episode_runner(args, cfg, mesh)
+    how = resolve_compile(args, mesh)
+    program = episode_runner(how, cfg, mesh)
     pidx, pcount = multihost.initialize_from_env()
     num_batches = len(batches_of(n, args.batch))
     timing = run_batches(program, params, arrays, n, args.batch, args.seed, models,
@@ -147,7 +147,7 @@ def run(args) -> int:
     metrics["eval/episodes_per_s"] = (timing["episodes_run"] / timing["run_s"]
                                       if timing["run_s"] > 0 else None)
     metrics["eval/compile_s"] = timing["compile_s"]
-    metrics["eval/compile"] = resolve_compile(args, mesh)
+    metrics["eval/compile"] = how
     metrics["eval/device"] = str(jax.devices()[0].device_kind)
     metrics["eval/devices"] = int(mesh.devices.size)
     metrics["eval/encoder"] = None if enc_cfg is None else (args.encoder or "shipped default")

@@ -169,6 +169,19 @@ def save_exported(path: Path, exported) -> str:
     return "exported"
 
 
+def load_or_export(paths: dict, export: Callable[[], dict]) -> tuple[dict, str]:
+    """`({name: Exported}, how)`: every program loaded from its path in `paths` ("loaded"),
+    or, if any is absent or damaged, all of `export()`'s, saved to their paths ("exported",
+    or "exported, not kept" where one could not be written). `export`'s errors, and
+    serialization's, propagate."""
+    exported = {k: load_exported(p) for k, p in paths.items()}
+    if all(e is not None for e in exported.values()):
+        return exported, "loaded"
+    exported = export()
+    kept = [save_exported(p, exported[k]) for k, p in paths.items()]
+    return exported, "exported" if all(k == "exported" for k in kept) else "exported, not kept"
+
+
 def compile_cached(program: Callable, inputs: tuple, program_id: tuple | None):
     """`(compiled, how)`: `compiled(*inputs)` runs `program`; `how` is "loaded" (the lowered
     program came from `programs_dir()`), "exported" (traced, lowered and saved there) or
@@ -182,16 +195,19 @@ def compile_cached(program: Callable, inputs: tuple, program_id: tuple | None):
     except Uncacheable as err:
         note(f"not kept: {err}")
         return program.lower(*inputs).compile(), None
-    exported, how = load_exported(path), "loaded"
-    if exported is None:
-        try:
-            t0 = time.perf_counter()
-            exported = export_flat(lambda *xs: program(*jax.tree.unflatten(treedef, xs)), leaves)
-            note(f"exported in {time.perf_counter() - t0:.1f} s")
-            how = save_exported(path, exported)
-        except Exception as err:  # noqa: BLE001 - not exportable (a custom call?): as before
-            note(f"not exported: {type(err).__name__}: {str(err)[:300]}")
-            return program.lower(*inputs).compile(), None
+
+    def export():
+        t0 = time.perf_counter()
+        out = export_flat(lambda *xs: program(*jax.tree.unflatten(treedef, xs)), leaves)
+        note(f"exported in {time.perf_counter() - t0:.1f} s")
+        return {"program": out}
+
+    try:
+        exported, how = load_or_export({"program": path}, export)
+    except Exception as err:  # noqa: BLE001 - not exportable (a custom call?): as before
+        note(f"not exported: {type(err).__name__}: {str(err)[:300]}")
+        return program.lower(*inputs).compile(), None
+    exported = exported["program"]
     try:
         t0 = time.perf_counter()
         lowered = jax.jit(exported.call).lower(*leaves)
